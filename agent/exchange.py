@@ -1,14 +1,17 @@
-"""A robot's remote GBP messages as plain entries, grouped by peer (no network here).
+"""A robot's remote GBP messages as stacked blocks, grouped by peer (no network here).
 
 :func:`outgoing` collects, after an iteration, every remote message this robot's graph
-sends (after GBP's external dropout), grouped by the peer robot on the edge's other side.
-:func:`incoming` stores received entries into the graph. The transport decides which
-groups actually leave (the channel model) and puts them on the wire.
+sends (after GBP's external dropout), grouped by the peer robot on the edge's other side,
+one :class:`Block` per variable space. :func:`incoming` stores received blocks into the
+graph. The transport decides which groups actually leave (the channel model) and puts them
+on the wire. Everything is stacked arrays: no Python work per message.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -18,21 +21,40 @@ from agent.gbp.spaces import SPACES
 
 DIRECTION_NAMES = {0: "f2v", 1: "v2f"}
 DIRECTION_CODES = {"f2v": 0, "v2f": 1}
+_POINT_SPACES = {(4, 4): "SE3", (3, 3): "SE2", (3,): "R3", (2,): "R2"}
 
 
-@dataclass(frozen=True)
-class Entry:
-    edge: int
-    direction: str
+class Rows(Protocol):
+    """Anything with the stacked fields of a block (a :class:`Block` or a received
+    ``protocol.GbpBlock``)."""
+
+    edge: np.ndarray
+    direction: np.ndarray
     point: np.ndarray
     eta: np.ndarray
     lam: np.ndarray
 
 
-def space_of_point(point: np.ndarray) -> str:
-    """The variable space a message's point belongs to, from its shape."""
-    shape = point.shape
-    return {(4, 4): "SE3", (3, 3): "SE2", (3,): "R3", (2,): "R2"}[shape]
+@dataclass(frozen=True)
+class Block:
+    """Messages of one variable space: row ``i`` is on edge ``edge[i]`` in direction
+    ``direction[i]`` (0 f2v, 1 v2f), ``(eta[i], lam[i])`` at ``point[i]``."""
+
+    space: str
+    edge: np.ndarray
+    direction: np.ndarray
+    point: np.ndarray
+    eta: np.ndarray
+    lam: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.edge.shape[0])
+
+
+def space_of_point(point_shape: tuple[int, ...]) -> str | None:
+    """The variable space of a message from its point's shape (one row's); None if none."""
+    return _POINT_SPACES.get(tuple(point_shape))
 
 
 def neighbours(graph: FactorGraph, me: int) -> set[int]:
@@ -45,41 +67,54 @@ def neighbours(graph: FactorGraph, me: int) -> set[int]:
             continue
         fo = keys.factor_owner(t["key"][rem])
         vo = keys.var_owner(t["var_key"][rem])
-        out.update(int(x) for x in np.where(fo == me, vo, fo))
+        out.update(np.unique(np.where(fo == me, vo, fo)).tolist())
     out.discard(me)
     return out
 
 
-def outgoing(graph: FactorGraph, me: int, step: int, it: int) -> dict[int, list[Entry]]:
-    """Remote messages this graph sends after iteration ``it``, keyed by receiving robot."""
-    out: dict[int, list[Entry]] = {}
+def outgoing(graph: FactorGraph, me: int, step: int, it: int) -> dict[int, list[Block]]:
+    """Remote messages this graph sends after iteration ``it``: per receiving robot, one
+    block per variable space (factor-to-variable rows first, each direction in edge-table
+    order). Each column is gathered once for all peers and handed out in slices."""
+    parts: dict[int, dict[str, list[Block]]] = {}
     for name, direction, e in graph.remote_out(step, it):
         if len(e) == 0:
             continue
         t = graph.edges[name].t
-        prefix = "f2v_out" if direction == F2V else "v2f_out"
         peers = (
             keys.var_owner(t["var_key"][e]) if direction == F2V else keys.factor_owner(t["key"][e])
         )
-        pts, etas, lams = t[prefix + "_pt"][e], t[prefix + "_eta"][e], t[prefix + "_lam"][e]
-        ekeys = t["key"][e]
-        dname = DIRECTION_NAMES[direction]
-        for i in range(len(e)):
-            peer = int(peers[i])
+        order = np.argsort(peers, kind="stable")
+        e, peers = e[order], peers[order]
+        cut = np.flatnonzero(peers[1:] != peers[:-1]) + 1
+        starts, ends = np.r_[0, cut], np.r_[cut, len(e)]
+        pre = "f2v_out" if direction == F2V else "v2f_out"
+        edge = np.ascontiguousarray(t["key"][e], dtype=np.int64)
+        codes = np.full(len(e), direction, dtype=np.int64)
+        pt, eta, lam = t[pre + "_pt"][e], t[pre + "_eta"][e], t[pre + "_lam"][e]
+        for peer, i, j in zip(peers[starts].tolist(), starts.tolist(), ends.tolist(), strict=True):
             if peer == me:
                 continue
-            out.setdefault(peer, []).append(
-                Entry(int(ekeys[i]), dname, pts[i].copy(), etas[i].copy(), lams[i].copy())
+            parts.setdefault(peer, {}).setdefault(name, []).append(
+                Block(name, edge[i:j], codes[i:j], pt[i:j], eta[i:j], lam[i:j])
             )
-    return out
+    return {peer: [_concat(bs) for bs in by_space.values()] for peer, by_space in parts.items()}
 
 
-def incoming(graph: FactorGraph, entries: list[Entry]) -> int:
-    """Store entries; returns how many matched an edge side of this graph."""
+def _concat(blocks: list[Block]) -> Block:
+    if len(blocks) == 1:
+        return blocks[0]
+    cols = ("edge", "direction", "point", "eta", "lam")
+    return Block(blocks[0].space, *(np.concatenate([getattr(b, c) for b in blocks]) for c in cols))
+
+
+def incoming(graph: FactorGraph, blocks: Iterable[Rows]) -> int:
+    """Store received blocks, in order; returns how many messages matched an edge side of
+    this graph."""
     n = 0
-    for en in entries:
-        space = space_of_point(en.point)
-        if space not in SPACES:
+    for b in blocks:
+        space = space_of_point(b.point.shape[1:])
+        if space is None or space not in SPACES:
             continue
-        n += graph.receive(space, DIRECTION_CODES[en.direction], en.edge, en.point, en.eta, en.lam)
+        n += graph.receive_many(space, b.direction, b.edge, b.point, b.eta, b.lam)
     return n

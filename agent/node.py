@@ -167,6 +167,7 @@ class Agent:
         self.bad_inputs = 0
         self.iters_per_step = 30
         self._subs: list[Any] = []
+        self._gbp_pubs: dict[str, Any] = {}
         self._token: Any = None
         self._pending_sense: dict[int, P.Sense] = {}
         self._last_done: tuple[int, int] = (0, -1)
@@ -280,7 +281,11 @@ class Agent:
             P.state_key(run, self.id), congestion_control=zenoh.CongestionControl.BLOCK
         )
         for key in (P.ctl_wildcard(run), P.sense_key(run, self.id), P.gbp_inbox(run, self.id)):
-            self._subs.append(self.session.declare_subscriber(key, self._enqueue))
+            self._subs.append(
+                self.session.declare_subscriber(
+                    key, zenoh.handlers.Callback(self._enqueue, indirect=False)
+                )
+            )
         self._subs.append(
             self.session.liveliness().declare_subscriber(
                 P.alive_wildcard(run), self._on_alive, history=True
@@ -364,7 +369,7 @@ class Agent:
                 return
             self.inbox.add(msg)
             c = self.counts.setdefault(msg.sender, PeerCounts())
-            c.recv_msgs += len(msg.entries)
+            c.recv_msgs += msg.n_messages
             c.recv_bytes += len(data)
         elif isinstance(msg, P.Sense):
             if self.robot is not None and msg.step <= self.robot.t:
@@ -469,6 +474,7 @@ class Agent:
         if not msg.includes(self.id):
             return  # left out of this iteration (paused, or not yet caught up)
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         deadline = time.monotonic() + self.cfg.batch_timeout_s
         while r.t < t:  # the step's sensing must be in before its first iteration
             try:
@@ -528,6 +534,7 @@ class Agent:
             wait_ms=1e3 * (t1 - t0),
             gbp_ms=1e3 * (t2 - t1),
             send_ms=1e3 * (t3 - t2),
+            cpu_ms=1e3 * (time.thread_time() - c0),
         )
 
     def _send(self, t: int, k: int) -> tuple[int, int, int, int, dict[str, dict[str, int]]]:
@@ -538,14 +545,15 @@ class Agent:
         sent_msgs = sent_bytes = dropped = payload = 0
         per_peer: dict[str, dict[str, int]] = {}
         for peer in sorted(neighbours(r.graph, self.id)):
-            entries = out.get(peer, [])
+            blocks = out.get(peer, [])
+            n_msgs = sum(b.n for b in blocks)
             c = self.counts.setdefault(peer, PeerCounts())
             if not self.links.delivered(self.id, peer, t, k):
                 c.dropped_batches += 1
-                dropped += len(entries)
-                per_peer[str(peer)] = {"dropped": len(entries)}
+                dropped += n_msgs
+                per_peer[str(peer)] = {"dropped": n_msgs}
                 continue
-            data = P.encode(make_batch(self.id, peer, t, k, entries))
+            data = P.encode(make_batch(self.id, peer, t, k, blocks))
             delay = self.links.delay_s(self.id, peer, t, k)
             if delay > 0.0:
                 if self.delay_line is None:
@@ -554,18 +562,23 @@ class Agent:
                 per_peer.setdefault(str(peer), {})["delay_ms"] = round(1e3 * delay, 3)
             else:
                 self._put_gbp(P.gbp_key(self.cfg.run, peer, self.id), data)
-            c.sent_msgs += len(entries)
+            c.sent_msgs += n_msgs
             c.sent_bytes += len(data)
-            sent_msgs += len(entries)
+            sent_msgs += n_msgs
             sent_bytes += len(data)
-            payload += payload_bytes(entries)
-            per_peer.setdefault(str(peer), {}).update(
-                sent=len(entries), bytes=len(data), payload=payload_bytes(entries)
-            )
+            size = payload_bytes(blocks)
+            payload += size
+            per_peer.setdefault(str(peer), {}).update(sent=n_msgs, bytes=len(data), payload=size)
         return sent_msgs, sent_bytes, dropped, payload, per_peer
 
     def _put_gbp(self, key: str, data: bytes) -> None:
-        self.session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = self._gbp_pubs.get(key)
+        if pub is None:  # one publisher per neighbour: the route is resolved once
+            pub = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            self._gbp_pubs[key] = pub
+        pub.put(data)
 
     def _report(self, t: int, k: int, st: Any, final: bool, sent: tuple | None = None) -> None:
         r = self.robot
@@ -615,6 +628,7 @@ class Agent:
                     reason=reason,
                     bad_inputs=self.bad_inputs,
                     max_rss_mb=rss_mb,
+                    cpu_s=round(sum(os.times()[:2]), 3),
                     traffic={str(p): vars(c) for p, c in sorted(self.counts.items())},
                 )
         finally:

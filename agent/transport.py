@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import protocol as P
-from agent.exchange import Entry
+from agent.exchange import Block, Rows
 from agent.gbp.keys import uniform
 
 LOSS_TAG = 0x10551  # the channel model's tag (coordinator.channel uses the same)
@@ -108,20 +108,18 @@ class Inbox:
     """Received batches by (step, iteration), released in order."""
 
     def __init__(self) -> None:
-        self._by_iter: dict[tuple[int, int], dict[int, list[Entry]]] = defaultdict(dict)
+        self._by_iter: dict[tuple[int, int], dict[int, list[Rows]]] = defaultdict(dict)
 
     def add(self, batch: P.GbpBatch) -> None:
-        self._by_iter[(batch.step, batch.iteration)][batch.sender] = [
-            Entry(e.edge, e.direction, e.point, e.eta, e.lam) for e in batch.entries
-        ]
+        self._by_iter[(batch.step, batch.iteration)][batch.sender] = list(batch.blocks)
 
     def senders(self, step: int, it: int) -> set[int]:
         return set(self._by_iter.get((step, it), {}))
 
-    def release(self, upto: tuple[int, int]) -> list[Entry]:
-        """Entries of every iteration up to and including ``upto``, in (iteration, sender)
+    def release(self, upto: tuple[int, int]) -> list[Rows]:
+        """Blocks of every iteration up to and including ``upto``, in (iteration, sender)
         order; they are removed from the inbox."""
-        out: list[Entry] = []
+        out: list[Rows] = []
         for k in sorted(k for k in self._by_iter if k <= upto):
             for s in sorted(self._by_iter[k]):
                 out.extend(self._by_iter[k][s])
@@ -129,7 +127,7 @@ class Inbox:
         return out
 
 
-def make_batch(me: int, peer: int, step: int, it: int, entries: list[Entry]) -> P.GbpBatch:
+def make_batch(me: int, peer: int, step: int, it: int, blocks: list[Block]) -> P.GbpBatch:
     """Build the wire message without re-validating what this robot computed itself."""
     return P.GbpBatch.model_construct(
         v=P.PROTOCOL_VERSION,
@@ -138,22 +136,18 @@ def make_batch(me: int, peer: int, step: int, it: int, entries: list[Entry]) -> 
         receiver=peer,
         step=step,
         iteration=it,
-        entries=[
-            P.GbpEntry.model_construct(
-                edge=e.edge,
-                direction=e.direction,
-                point=np.ascontiguousarray(e.point),
-                eta=np.ascontiguousarray(e.eta),
-                lam=np.ascontiguousarray(e.lam),
+        blocks=[
+            P.GbpBlock.model_construct(
+                edge=b.edge, direction=b.direction, point=b.point, eta=b.eta, lam=b.lam
             )
-            for e in entries
+            for b in blocks
         ],
     )
 
 
-def payload_bytes(entries: list[Entry]) -> int:
+def payload_bytes(blocks: list[Block]) -> int:
     """Bytes of the Gaussians themselves (point, eta, Lambda as float64)."""
-    return sum(8 * (e.point.size + e.eta.size + e.lam.size) for e in entries)
+    return sum(8 * (b.point.size + b.eta.size + b.lam.size) for b in blocks)
 
 
 class DelayLine:

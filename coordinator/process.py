@@ -506,11 +506,7 @@ class Coordinator:
                     )
                 self._put(
                     P.ctl_key(run, "iterate"),
-                    P.Iterate(
-                        step=t,
-                        iteration=k,
-                        expect=[P.Expect(robot=r, senders=v) for r, v in expect.items()],
-                    ),
+                    P.Iterate.of(t, k, expect),
                 )
                 reported = self._collect(t, k, set(expect))
                 if self.progress:

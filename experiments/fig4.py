@@ -4,7 +4,8 @@ Left: N = 16 robots, 10 motions, robust kernel off: RMSE of T_WB, T_BS, t_BM aft
 iteration of GBP (all robots in parallel, the paper's 30 % message dropout), block
 Gauss-Seidel and block SOR (one iteration = one ordered sweep over the robots, each robot a
 damped Gauss-Newton step on its own variables, see :mod:`coordinator.baselines.gauss_seidel`),
-with GTSAM Levenberg-Marquardt's final error as a horizontal line.
+the same two with Choudhary et al.'s single linearisation (GS-lin, SOR-lin), with GTSAM
+Levenberg-Marquardt's final error as a horizontal line.
 
 Right: N = 16, 50 motions, robust kernel on (paper defaults), a share of the inter-robot GBP
 messages dropped by the channel in every iteration (``ChannelConfig.loss``: 0 ... 100 %),
@@ -48,13 +49,30 @@ QUICK = {
     "iters_right": 100,
 }
 PANELS = (("T_WB", "ate_m"), ("T_BS", "ate_m"), ("t_BM", "ate_m"))
+LABELS = {"gbp": "GBP", "gs": "GS", "sor": "SOR", "gs_lin": "GS-lin", "sor_lin": "SOR-lin"}
+BLOCK_SOLVERS = {  # name: (over-relaxed, re-linearised at every block update)
+    "gs": (False, True),
+    "sor": (True, True),
+    "gs_lin": (False, False),
+    "sor_lin": (True, False),
+}
+"""``gs``/``sor``: a damped Gauss-Newton step per robot block at the current estimates.
+``*_lin``: Choudhary et al.'s scheme, the whole graph linearised once at the initial guess and
+the linear system swept block by block (it converges to one Gauss-Newton step)."""
 
 
-def gs_run(cfg, omega: float, sweeps: int, runs, bar: C.Bar, label: str) -> dict[str, Any]:  # noqa: ANN001
+def gs_run(  # noqa: ANN001
+    cfg, omega: float, sweeps: int, runs, bar: C.Bar, label: str, relinearise: bool = True
+) -> dict[str, Any]:
     s = GSSettings(
-        omega=omega, calib=cfg.gbp.calib, robust=cfg.gbp.robust, calib_sigma=cfg.gbp.calib_sigma
+        omega=omega,
+        calib=cfg.gbp.calib,
+        robust=cfg.gbp.robust,
+        calib_sigma=cfg.gbp.calib_sigma,
+        relinearise=relinearise,
     )
-    key = f"{'gs' if omega == 1.0 else 'sor'}{omega:g}_" + C.run_key(cfg, "block") + f"_sw{sweeps}"
+    kind = ("gs" if omega == 1.0 else "sor") + ("" if relinearise else "lin")
+    key = f"{kind}{omega:g}_" + C.run_key(cfg, "block") + f"_sw{sweeps}"
     want = {"world": asdict(cfg.world), "settings": asdict(s), "sweeps": sweeps}
     want = _jsonable(want)
     bar.start(label)
@@ -84,8 +102,9 @@ def first_below(curve: np.ndarray, level: float) -> int | None:
 def run_left(args: Any, bar: C.Bar) -> dict[str, Any]:
     runs = C.out_dir(args) / "runs"
     n, T, K = args.robots, args.steps_left, args.iters_left
-    gbp, gs, sor, lm = [], [], [], []
-    walls: dict[str, list[float]] = {"gbp": [], "gs": [], "sor": [], "lm": []}
+    gbp, lm = [], []
+    block: dict[str, list] = {name: [] for name in BLOCK_SOLVERS}
+    walls: dict[str, list[float]] = {"gbp": [], **{name: [] for name in BLOCK_SOLVERS}, "lm": []}
     for s in range(args.seeds):
         cfg = C.make_config(n, T, s, robust=False)
         g, _ = C.gbp_run(
@@ -99,9 +118,10 @@ def run_left(args: Any, bar: C.Bar) -> dict[str, Any]:
         )
         gbp.append(g["per_iteration"])
         walls["gbp"].append(g["wall_s"])
-        for lst, om, nm in ((gs, GS_OMEGA, "gs"), (sor, args.omega, "sor")):
-            r = gs_run(cfg, om, K, runs, bar, f"left seed {s}: {nm.upper()} omega={om:g}")
-            lst.append(r["history"])
+        for nm, (sor, relin) in BLOCK_SOLVERS.items():
+            om = args.omega if sor else GS_OMEGA
+            r = gs_run(cfg, om, K, runs, bar, f"left seed {s}: {nm} omega={om:g}", relin)
+            block[nm].append(r["history"])
             walls[nm].append(r["wall_s"])
         lmr, _ = C.lm_run(cfg, runs, bar, label=f"left seed {s}: LM")
         lm.append(lmr["final"])
@@ -117,7 +137,7 @@ def run_left(args: Any, bar: C.Bar) -> dict[str, Any]:
     }
     lm_ate = C.mean_std(m["T_WB"]["ate_m"] for m in lm)[0]
     level = 1.1 * lm_ate
-    for name, series in (("gbp", gbp), ("gs", gs), ("sor", sor)):
+    for name, series in (("gbp", gbp), *block.items()):
         out["curves"][name] = {
             f"{v}.{f}": C.curves(series, v, f).tolist() for v, fs in C.FIELDS.items() for f in fs
         }
@@ -175,12 +195,14 @@ def checks(left: dict[str, Any], right: dict[str, Any]) -> list[C.Check]:
     def it(x: int | None) -> float:
         return float("inf") if x is None else float(x)
 
+    others = [name for name in BLOCK_SOLVERS if name in r]
     out.append(
         C.Check(
             "GBP reaches LM's final T_WB ATE + 10 % in fewer iterations than GS and SOR",
-            it(r["gbp"]) < it(r["gs"]) and it(r["gbp"]) < it(r["sor"]),
-            f"level {left['reach_level_m']:.4f} m; first iteration GBP {r['gbp']}, GS {r['gs']}, "
-            f"SOR {r['sor']} (None: not within the run)",
+            all(it(r["gbp"]) < it(r[name]) for name in others),
+            f"level {left['reach_level_m']:.4f} m; first iteration: "
+            + ", ".join(f"{LABELS[name]} {r[name]}" for name in ["gbp", *others])
+            + " (None: not within the run)",
         )
     )
     f = right["final"]
@@ -211,10 +233,10 @@ def checks(left: dict[str, Any], right: dict[str, Any]) -> list[C.Check]:
 def plot(left: dict[str, Any], right: dict[str, Any], path) -> None:  # noqa: ANN001
     plt = C.plt()
     fig, axes = plt.subplots(3, 2, figsize=(11, 9), sharex="col")
-    names = {"gbp": "GBP", "gs": "GS", "sor": f"SOR (omega={left['omega_sor']:g})"}
     for row, (v, f) in enumerate(PANELS):
         ax = axes[row, 0]
-        for name, lab in names.items():
+        for name in left["curves"]:
+            lab = LABELS[name] + (f" (omega={left['omega_sor']:g})" if "sor" in name else "")
             ys = np.array(left["curves"][name][f"{v}.{f}"])
             C.band(ax, np.arange(ys.shape[1]), ys, lab)
         ax.axhline(left["lm_final"][v][f]["mean"], color="k", ls="--", lw=1, label="LM (final)")
@@ -244,12 +266,13 @@ def _rounds(left: dict[str, Any]) -> str:
     """The same in sequential communication rounds: a GBP iteration is one parallel round,
     a GS/SOR sweep is N robot updates, each waiting for its predecessor."""
     r, n = left["reach"], left["robots"]
-    if r["gs"] is None or r["sor"] is None or r["gbp"] is None:
+    if any(x is None for x in r.values()):
         return ""
     return (
-        f" In sequential communication rounds (a GBP iteration is one parallel round, a sweep "
-        f"N = {n} rounds, robot after robot): GBP {r['gbp']}, GS {r['gs'] * n}, "
-        f"SOR {r['sor'] * n}."
+        " In sequential communication rounds (a GBP iteration is one parallel round, a sweep "
+        f"N = {n} rounds, robot after robot): "
+        + ", ".join(f"{LABELS[k]} {x if k == 'gbp' else x * n}" for k, x in r.items())
+        + "."
     )
 
 
@@ -269,7 +292,8 @@ def body_md(left: dict[str, Any], right: dict[str, Any], args: Any) -> str:
     K = left["iterations"]
     ks = [k for k in (0, 1, 2, 5, 10, 20, 50, 100, 200, 300) if k <= K]
     rows = []
-    for name, lab in (("gbp", "GBP"), ("gs", "GS"), ("sor", "SOR")):
+    for name in left["curves"]:
+        lab = LABELS[name]
         for v, f in PANELS:
             ys = np.array(left["curves"][name][f"{v}.{f}"]).mean(0)
             rows.append([lab, v] + [f"{ys[k]:.4f}" for k in ks])
@@ -279,8 +303,14 @@ def body_md(left: dict[str, Any], right: dict[str, Any], args: Any) -> str:
     lines += [
         "",
         f"First iteration whose mean T_WB ATE is within LM + 10 % ({left['reach_level_m']:.4f} m):"
-        f" GBP {left['reach']['gbp']}, GS {left['reach']['gs']}, SOR {left['reach']['sor']}."
+        + ", ".join(f" {LABELS[k]} {x}" for k, x in left["reach"].items())
+        + "."
         + _rounds(left),
+        "",
+        "GS, SOR: a damped Gauss-Newton step per robot block at the current estimates (the"
+        " non-linear generalisation). GS-lin, SOR-lin: Choudhary et al.'s scheme, the whole"
+        " graph linearised once at the initial guess and the linear system swept robot by"
+        " robot.",
         "",
         "Mean wall time per run [s]: "
         + ", ".join(f"{k} {v[0]:.1f}" for k, v in left["wall_s"].items()),
@@ -321,7 +351,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = C.out_dir(args)
     cmd = C.command_line(NAME, argv)
     t0 = C.start()
-    n_runs = args.seeds * 4 + args.seeds * (len(args.losses) + 1)
+    n_runs = args.seeds * (2 + len(BLOCK_SOLVERS)) + args.seeds * (len(args.losses) + 1)
     with C.Bar(n_runs, "Fig. 4 runs") as bar:
         left = run_left(args, bar)
         right = run_right(args, bar)

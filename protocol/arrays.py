@@ -27,7 +27,9 @@ from pydantic_core import PydanticCustomError, core_schema
 __all__ = [
     "AnyArray",
     "ArraySpec",
+    "Int64Vec",
     "Mat3",
+    "MatStack",
     "Mat6",
     "Marker",
     "Point",
@@ -36,12 +38,14 @@ __all__ = [
     "Pose3",
     "PoseStack",
     "PointSigma",
+    "PointStack",
     "PoseSigma",
     "SquareMat",
     "Vec",
     "Vec2",
     "Vec3",
     "Vec6",
+    "VecStack",
     "describe",
 ]
 
@@ -109,7 +113,8 @@ class ArraySpec:
     instead of the tuple means any shape); ``square`` requires the last two dimensions of a
     2-D-or-more array to be equal; ``positive`` requires every value > 0 (standard
     deviations); ``pose`` requires each trailing (k, k) block to be a homogeneous rigid
-    transform (bottom row [0 .. 0 1], orthonormal rotation block with det > 0).
+    transform (bottom row [0 .. 0 1], orthonormal rotation block with det > 0); ``integer``
+    makes it an int64 array (keys, codes) instead of a finite float64 one.
     """
 
     label: str
@@ -117,9 +122,11 @@ class ArraySpec:
     square: bool = False
     positive: bool = False
     pose: bool = False
+    integer: bool = False
 
     def check(self, value: Any, wire: bool = False) -> np.ndarray:
-        """Validate ``value`` and return it as a read-only float64 ndarray (a view)."""
+        """Validate ``value`` and return it as a read-only float64 (``integer``: int64)
+        ndarray (a view)."""
         if type(value) is np.ndarray:
             arr = value
         elif isinstance(value, np.ndarray):
@@ -127,13 +134,17 @@ class ArraySpec:
         elif not wire and isinstance(value, list | tuple):
             arr = self._from_sequence(value)
         else:
-            raise _fail("array_type", self.label, "expected a float64 numpy array", value)
+            kind = "an int64" if self.integer else "a float64"
+            raise _fail("array_type", self.label, f"expected {kind} numpy array", value)
         dtype = arr.dtype
-        if dtype is not _F8 and (dtype.kind != "f" or dtype.itemsize != 8):
+        if self.integer:
+            if dtype.kind != "i" or dtype.itemsize != 8:
+                raise _fail("array_dtype", self.label, "expected an int64 array", value)
+        elif dtype is not _F8 and (dtype.kind != "f" or dtype.itemsize != 8):
             raise _fail("array_dtype", self.label, "expected a float64 array", value)
         if not _shape_ok(self.shapes, self.square, arr.shape):
             self._shape_error(arr)
-        if not _all_finite(arr):
+        if not self.integer and not _all_finite(arr):
             bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
             raise _fail("array_finite", self.label, f"non-finite value at index {bad}", value)
         if self.positive and not (arr > 0).all():
@@ -148,10 +159,16 @@ class ArraySpec:
     def _from_sequence(self, value: list | tuple) -> np.ndarray:
         try:
             arr = np.asarray(value)
-        except (ValueError, TypeError):
+        except (ValueError, TypeError, OverflowError):
             raise _fail(
                 "array_type", self.label, "not a rectangular numeric array", value
             ) from None
+        if self.integer:
+            if arr.dtype.kind not in "iu" and not (arr.size == 0 and arr.dtype.kind == "f"):
+                raise _fail("array_type", self.label, "expected integers", value)
+            if arr.dtype.kind == "u" and arr.size and arr.max() > np.iinfo(np.int64).max:
+                raise _fail("array_type", self.label, "integer does not fit in int64", value)
+            return arr.astype(np.int64)
         if arr.dtype.kind not in "iuf":
             raise _fail("array_type", self.label, "expected real numbers", value)
         return arr.astype(np.float64)
@@ -223,5 +240,12 @@ Vec = Annotated[np.ndarray, ArraySpec("Vec", ((None,),))]
 SquareMat = Annotated[np.ndarray, ArraySpec("SquareMat", ((None, None),), square=True)]
 #: Linearisation point of a GBP message: (d,) for Euclidean, (k, k) for a matrix Lie group.
 Point = Annotated[np.ndarray, ArraySpec("Point", ((None,), (None, None)), square=True)]
+#: Stacks of GBP messages (row i is message i): linearisation points (n, d) for Euclidean
+#: variables or (n, k, k) for a matrix Lie group, information vectors (n, d) and matrices
+#: (n, d, d), int64 edge keys and direction codes (n,).
+PointStack = Annotated[np.ndarray, ArraySpec("PointStack", ((None, None), (None, None, None)))]
+VecStack = Annotated[np.ndarray, ArraySpec("VecStack", ((None, None),))]
+MatStack = Annotated[np.ndarray, ArraySpec("MatStack", ((None, None, None),), square=True)]
+Int64Vec = Annotated[np.ndarray, ArraySpec("Int64Vec", ((None,),), integer=True)]
 #: Any finite float64 array.
 AnyArray = Annotated[np.ndarray, ArraySpec("Array")]

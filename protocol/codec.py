@@ -2,7 +2,7 @@
 
 Wire format: a message is the msgpack array of its field values in
 :func:`~protocol.messages.wire_fields` order, ``[kind, v, field, ...]``; a sub-model
-(``Odometry``, ``Observation``, ``GbpEntry``, ``IterationStats``) is the array of its field
+(``Odometry``, ``Observation``, ``GbpBlock``, ``IterationStats``) is the array of its field
 values; ``None``, bools, ints, floats (always float64), strs, lists and str-keyed maps are
 msgpack's own. A numpy array is msgpack ext type :data:`EXT_NDARRAY` holding
 
@@ -18,6 +18,7 @@ is not one of our messages.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -27,6 +28,7 @@ from pydantic import BaseModel, ValidationError
 
 from protocol.arrays import describe
 from protocol.errors import ProtocolError
+from protocol.fast import gbp_batch
 from protocol.messages import MESSAGE_TYPES, Message, MessageBase, wire_fields
 from protocol.version import PROTOCOL_VERSION
 
@@ -49,17 +51,26 @@ def _varint(n: int) -> bytes:
             return bytes(out)
 
 
+@functools.lru_cache(maxsize=4096)
+def _header(code: int, shape: tuple[int, ...]) -> bytes:
+    return bytes([code << 4 | len(shape)]) + b"".join(_varint(n) for n in shape)
+
+
 def pack_array(arr: np.ndarray) -> msgpack.ExtType:
     """The ext value of a float64 or int64 array (any byte order, any strides)."""
-    kind, size = arr.dtype.kind, arr.dtype.itemsize
+    dtype = arr.dtype
+    kind, size = dtype.kind, dtype.itemsize
     if size != 8 or kind not in "fi":
         raise ProtocolError(f"array: only float64 and int64 arrays go on the wire, got {arr.dtype}")
     if arr.ndim > _MAX_NDIM:
         raise ProtocolError(f"array: at most {_MAX_NDIM} dimensions, got {arr.ndim}")
     code = 0 if kind == "f" else 1
-    header = bytes([code << 4 | arr.ndim]) + b"".join(_varint(n) for n in arr.shape)
-    data = np.ascontiguousarray(arr, dtype=_DTYPES[code]).tobytes()
-    return msgpack.ExtType(EXT_NDARRAY, header + data)
+    native = _DTYPES[code]
+    if dtype == native and arr.flags.c_contiguous:
+        data = arr.tobytes()
+    else:
+        data = np.ascontiguousarray(arr, dtype=native).tobytes()
+    return msgpack.ExtType(EXT_NDARRAY, _header(code, arr.shape) + data)
 
 
 def _read_shape(payload: bytes, ndim: int) -> tuple[tuple[int, ...], int]:
@@ -106,9 +117,18 @@ def _ext_hook(code: int, payload: bytes) -> Any:
     return unpack_array(payload)
 
 
+_PLAIN = (int, float, str, bool, type(None))
+
+
 def _to_wire(value: Any) -> Any:
+    t = type(value)
+    if t is np.ndarray:
+        return pack_array(value)
+    if t in _PLAIN:
+        return value
     if isinstance(value, BaseModel):
-        return [_to_wire(getattr(value, name)) for name in wire_fields(type(value))]
+        d = value.__dict__
+        return [_to_wire(d[name]) for name in wire_fields(t)]
     if isinstance(value, np.ndarray):
         return pack_array(value)
     if isinstance(value, list | tuple):
@@ -166,6 +186,10 @@ def decode(data: bytes | bytearray | memoryview, *, max_bytes: int = MAX_MESSAGE
             f"{kind}.v: unsupported protocol version {describe(version)} "
             f"(this build speaks {PROTOCOL_VERSION})"
         )
+    if kind == "gbp":
+        fast = gbp_batch(obj)
+        if fast is not None:
+            return fast
     try:
         return cls.model_validate(obj, context=_WIRE)
     except ValidationError as exc:

@@ -15,7 +15,7 @@ class ProtocolError(ValueError):
     """A message, payload or key that violates the wire contract.
 
     ``reason`` is a one-line human-readable explanation that names the offending field and
-    value, e.g. ``"gbp.entries.0.lam: not symmetric ...; got ndarray(float64, (3, 3))"``.
+    value, e.g. ``"gbp.blocks.0: lam[2] is not symmetric (max |lam - lam.T| = 0.5)"``.
     """
 
     def __init__(self, reason: str) -> None:

@@ -35,14 +35,15 @@ from pydantic import (
 from protocol.arrays import (
     AnyArray,
     ArraySpec,
+    Int64Vec,
     Marker,
-    Point,
+    MatStack,
     PointSigma,
+    PointStack,
     Pose,
     PoseSigma,
-    SquareMat,
-    Vec,
     Vec2,
+    VecStack,
     describe,
 )
 from protocol.version import PROTOCOL_VERSION
@@ -52,7 +53,7 @@ __all__ = [
     "FaultReply",
     "FaultRequest",
     "GbpBatch",
-    "GbpEntry",
+    "GbpBlock",
     "Impairment",
     "IterationStats",
     "Iterate",
@@ -270,13 +271,6 @@ def _unique(ids: list[int], what: str) -> None:
         raise ValueError(f"{what} has duplicate ids: {ids}")
 
 
-class Expect(WireModel):
-    """Robot ``robot`` waits for the batches of ``senders``."""
-
-    robot: NonNeg
-    senders: list[NonNeg] = Field(default_factory=list)
-
-
 class Reach(WireModel):
     """Robot ``robot`` can send to ``peers`` this step."""
 
@@ -287,32 +281,73 @@ class Reach(WireModel):
 class Iterate(MessageBase):
     """Coordinator to everyone (``ctl/iterate``): run GBP iteration ``iteration`` of ``step``.
 
-    ``expect`` names every robot that takes part in this iteration (a robot the coordinator
+    ``robots`` names every robot that takes part in this iteration (a robot the coordinator
     left out, e.g. one that is paused or still catching up, sits it out). In lockstep robot
-    ``r`` starts only once it holds the batches of the previous iteration from every robot
-    in ``expect[r]`` (the senders whose batches the channel delivered), or a timeout turns a
-    missing one into a logged loss.
+    ``robots[i]`` starts only once it holds the batches of the previous iteration from every
+    robot in ``senders[sender_start[i]:sender_start[i + 1]]`` (the senders whose batches the
+    channel delivered), or a timeout turns a missing one into a logged loss. The lists are
+    stored flat (compressed rows) so that a swarm-wide broadcast decodes in O(1) Python work.
+    Build one with :meth:`of`.
     """
 
     kind: Literal["iterate"] = "iterate"
     step: NonNeg
     iteration: NonNeg
-    expect: list[Expect] = Field(default_factory=list)
+    robots: Int64Vec = Field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    sender_start: Int64Vec = Field(default_factory=lambda: np.zeros(1, dtype=np.int64))
+    senders: Int64Vec = Field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    @classmethod
+    def of(cls, step: int, iteration: int, expect: dict[int, list[int]]) -> Iterate:
+        """From ``{robot: senders it waits for}``."""
+        robots = list(expect)
+        flat = [x for r in robots for x in expect[r]]
+        starts = np.cumsum([0] + [len(expect[r]) for r in robots])
+        return cls(
+            step=step,
+            iteration=iteration,
+            robots=np.array(robots, dtype=np.int64),
+            sender_start=starts.astype(np.int64),
+            senders=np.array(flat, dtype=np.int64),
+        )
 
     @model_validator(mode="after")
     def _check(self) -> Iterate:
-        _unique([e.robot for e in self.expect], "expect")
-        for e in self.expect:
-            _unique(e.senders, f"expect.{e.robot}")
+        m, k = len(self.robots), len(self.senders)
+        start = self.sender_start
+        if start.shape != (m + 1,):
+            raise ValueError(f"sender_start has shape {start.shape}, expected ({m + 1},)")
+        if start[0] != 0 or start[-1] != k or (np.diff(start) < 0).any():
+            raise ValueError(f"sender_start must rise from 0 to {k}, got {describe(start)}")
+        for name, ids in (("robots", self.robots), ("senders", self.senders)):
+            if len(ids) and ids.min() < 0:
+                raise ValueError(f"{name} has a negative id: {describe(ids)}")
+        if len(np.unique(self.robots)) != m:
+            raise ValueError(f"robots has duplicate ids: {self.robots.tolist()}")
+        if k:
+            row = np.repeat(np.arange(m), np.diff(start))
+            order = np.lexsort((self.senders, row))
+            r, snd = row[order], self.senders[order]
+            dup = np.flatnonzero((r[1:] == r[:-1]) & (snd[1:] == snd[:-1]))
+            if len(dup):
+                who = int(self.robots[r[dup[0]]])
+                raise ValueError(f"senders of robot {who} has a duplicate id {int(snd[dup[0]])}")
         return self
 
     def expected(self, robot: int) -> list[int]:
         """The senders robot ``robot`` must wait for."""
-        return next((e.senders for e in self.expect if e.robot == robot), [])
+        i = np.flatnonzero(self.robots == robot)
+        if len(i) == 0:
+            return []
+        return self.senders[self.sender_start[i[0]] : self.sender_start[i[0] + 1]].tolist()
 
     def includes(self, robot: int) -> bool:
         """Whether robot ``robot`` takes part in this iteration."""
-        return any(e.robot == robot for e in self.expect)
+        return bool((self.robots == robot).any())
+
+    def expect(self) -> dict[int, list[int]]:
+        """``{robot: senders}``, the inverse of :meth:`of`."""
+        return {int(r): self.expected(int(r)) for r in self.robots}
 
 
 class Stop(MessageBase):
@@ -394,72 +429,106 @@ class Sense(MessageBase):
         return self
 
 
-def _asymmetry(lam: np.ndarray) -> tuple[float, float]:
-    """(max |lam - lam.T|, max |lam|) of a square matrix; (0, 0) fast when exactly symmetric."""
-    if lam.shape[0] <= 8:
-        rows = lam.tolist()
-        if rows == [list(col) for col in zip(*rows, strict=True)]:
-            return 0.0, 0.0
-    with np.errstate(over="ignore"):  # an overflowing difference is inf: not symmetric
-        return float(np.abs(lam - lam.T).max()), float(np.abs(lam).max())
+#: Direction codes of a GBP message (``GbpBlock.direction``).
+F2V, V2F = 0, 1
+DIRECTION_NAMES = {F2V: "f2v", V2F: "v2f"}
 
 
-class GbpEntry(WireModel):
-    """One GBP message on edge ``edge`` (an int64 key the two robots agree on), in
-    information form ``(eta, lam)`` in the tangent space at ``point``.
+def _asymmetric_row(lam: np.ndarray) -> tuple[int, float] | None:
+    """The first row ``i`` of a (n, d, d) stack whose ``max |lam_i - lam_i^T|`` exceeds
+    ``LAM_SYM_RTOL`` times its largest entry, with that asymmetry; None if every one passes
+    (exactly symmetric stacks, the usual case, take one comparison)."""
+    lt = np.swapaxes(lam, -1, -2)
+    if np.array_equal(lam, lt):
+        return None
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is inf: not symmetric
+        asym = np.abs(lam - lt).max(axis=(1, 2))
+        scale = np.abs(lam).max(axis=(1, 2))
+    bad = np.flatnonzero(~(asym <= LAM_SYM_RTOL * scale))
+    return (int(bad[0]), float(asym[bad[0]])) if len(bad) else None
 
-    ``point`` is (d,) for a Euclidean variable or (k, k) for a matrix Lie group of dimension
-    d = k (k - 1) / 2 (SE(3): k = 4, d = 6; SE(2): k = 3, d = 3); ``eta`` is (d,), ``lam`` is
-    (d, d) and symmetric to ``LAM_SYM_RTOL`` relative to its largest entry.
+
+class GbpBlock(WireModel):
+    """``n >= 1`` GBP messages on edges of one variable space, as stacked arrays (row ``i``
+    is one message): on edge ``edge[i]`` (an int64 key the two robots agree on), in direction
+    ``direction[i]`` (0: factor to variable, 1: variable to factor), in information form
+    ``(eta[i], lam[i])`` in the tangent space at ``point[i]``.
+
+    ``point`` is (n, d) for a Euclidean variable or (n, k, k) for a matrix Lie group of
+    dimension d = k (k - 1) / 2 (SE(3): k = 4, d = 6; SE(2): k = 3, d = 3); ``eta`` is (n, d),
+    ``lam`` is (n, d, d), each matrix symmetric to ``LAM_SYM_RTOL`` relative to its largest
+    entry.
     """
 
-    edge: Int64
-    direction: Literal["f2v", "v2f"]
-    point: Point
-    eta: Vec
-    lam: SquareMat
+    edge: Int64Vec
+    direction: Int64Vec
+    point: PointStack
+    eta: VecStack
+    lam: MatStack
 
     @model_validator(mode="after")
-    def _check(self) -> GbpEntry:
-        d = self.eta.shape[0]
-        if d == 0:
-            raise ValueError("eta is empty")
-        if self.lam.shape != (d, d):
-            raise ValueError(f"lam {self.lam.shape} does not match eta ({d},)")
+    def _check(self) -> GbpBlock:
+        n, d = self.eta.shape
+        if n == 0 or d == 0:
+            raise ValueError(f"eta {self.eta.shape} is empty")
+        for name in ("edge", "direction"):
+            if getattr(self, name).shape != (n,):
+                raise ValueError(f"{name} {getattr(self, name).shape} does not match eta {(n, d)}")
+        if self.lam.shape != (n, d, d):
+            raise ValueError(f"lam {self.lam.shape} does not match eta {(n, d)}")
         p = self.point.shape
-        point_dim = p[0] if len(p) == 1 else p[0] * (p[0] - 1) // 2
+        if p[0] != n:
+            raise ValueError(f"point {p} does not match eta {(n, d)}")
+        if len(p) == 3 and p[1] != p[2]:
+            raise ValueError(f"point {p}: a group element must be square")
+        point_dim = p[1] if len(p) == 2 else p[1] * (p[1] - 1) // 2
         if point_dim != d:
             raise ValueError(f"point {p} has tangent dimension {point_dim}, eta has {d}")
-        asym, scale = _asymmetry(self.lam)
-        if asym > LAM_SYM_RTOL * scale:
-            raise ValueError(f"lam is not symmetric (max |lam - lam.T| = {asym:.3g})")
+        bad_dir = np.flatnonzero((self.direction != F2V) & (self.direction != V2F))
+        if len(bad_dir):
+            i = int(bad_dir[0])
+            raise ValueError(f"direction[{i}] is {int(self.direction[i])}, not 0 (f2v) or 1 (v2f)")
+        asym = _asymmetric_row(self.lam)
+        if asym is not None:
+            raise ValueError(f"lam[{asym[0]}] is not symmetric (max |lam - lam.T| = {asym[1]:.3g})")
         return self
+
+    @property
+    def n(self) -> int:
+        return int(self.edge.shape[0])
 
 
 class GbpBatch(MessageBase):
     """Robot ``sender`` to robot ``receiver`` (``robot/<receiver>/gbp/<sender>``): all its
-    GBP messages of one iteration, possibly none (an empty batch still says "done").
-    At most one entry per (edge, direction)."""
+    GBP messages of one iteration in blocks of one variable space each, possibly none (an
+    empty batch still says "done"). At most one message per (edge, direction) in the batch."""
 
     kind: Literal["gbp"] = "gbp"
     sender: NonNeg
     receiver: NonNeg
     step: NonNeg
     iteration: NonNeg
-    entries: list[GbpEntry] = Field(default_factory=list)
+    blocks: list[GbpBlock] = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _check(self) -> GbpBatch:
         if self.sender == self.receiver:
             raise ValueError(f"sender and receiver are both {self.sender}")
-        seen: set[tuple[int, str]] = set()
-        for i, e in enumerate(self.entries):
-            if (e.edge, e.direction) in seen:
-                raise ValueError(
-                    f"entries.{i}: duplicate (edge, direction) {(e.edge, e.direction)}"
-                )
-            seen.add((e.edge, e.direction))
+        if not self.blocks:
+            return self
+        seen: set[tuple[int, int]] = set()
+        for b in self.blocks:
+            for pair in zip(b.edge.tolist(), b.direction.tolist(), strict=True):
+                if pair in seen:
+                    raise ValueError(
+                        f"duplicate (edge, direction) {(pair[0], DIRECTION_NAMES[pair[1]])}"
+                    )
+                seen.add(pair)
         return self
+
+    @property
+    def n_messages(self) -> int:
+        return sum(b.n for b in self.blocks)
 
 
 class IterationStats(WireModel):

@@ -5,4 +5,4 @@ any change to a message's fields, their order (the wire format is positional), t
 meaning, or to the codec.
 """
 
-PROTOCOL_VERSION = 3  # 2: Sense.landmarks (planar real data); 3: LinkState.impair, faults
+PROTOCOL_VERSION = 4  # 2: Sense.landmarks; 3: LinkState.impair, faults; 4: GbpBlock stacks

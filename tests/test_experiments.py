@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.sparse import vstack as sp_vstack
 
 from agent.gbp.settings import GBPSettings
 from coordinator.baselines.gauss_seidel import GSSettings, solve_block
@@ -85,6 +86,27 @@ def test_block_gauss_seidel_reaches_lm() -> None:
         for v in ref:
             for f in ref[v]:
                 assert got[v][f] == pytest.approx(ref[v][f], rel=1e-3), (omega, v, f)
+
+
+def test_linear_block_gauss_seidel_converges_to_the_gauss_newton_step() -> None:
+    """Choudhary et al.'s scheme: the sweeps solve the once-linearised system; after enough
+    of them the step equals the direct sparse solve of H d = -g (GS and SOR alike)."""
+    import scipy.sparse.linalg as spla
+
+    from coordinator.baselines.gauss_seidel import BlockProblem, LinearBlockSolver
+
+    world = World(WorldConfig(robots=4, steps=3, seed=1))
+    sensing = [world.advance() for _ in range(3)]
+    for omega in (1.0, 1.5):
+        prob = BlockProblem(world, sensing)
+        solver = LinearBlockSolver(prob, GSSettings(omega=omega, relinearise=False))
+        H = sp_vstack(solver.rows).tocsc()
+        d_star = spla.spsolve(H, -solver.g)
+        for _ in range(200):
+            solver.sweep()
+        assert np.max(np.abs(solver.d - d_star)) <= 1e-9 * np.max(np.abs(d_star)), omega
+        # the estimate is X0 (+) d: poses moved by the step, in the solver's problem
+        assert not np.allclose(prob.P, solver.P0)
 
 
 # ----------------------------------------------------------------------------- quick variants

@@ -21,7 +21,7 @@ from protocol import (
     FaultReply,
     FaultRequest,
     GbpBatch,
-    GbpEntry,
+    GbpBlock,
     Impairment,
     Iterate,
     IterationStats,
@@ -48,7 +48,6 @@ from protocol import (
     parse,
 )
 from protocol.codec import EXT_NDARRAY, pack_array, unpack_array
-from protocol.messages import Expect
 
 # Any warning (e.g. numpy overflow while validating garbage) is a failure: receivers must
 # reject quietly, with a ProtocolError only.
@@ -86,15 +85,17 @@ def stats() -> IterationStats:
     )
 
 
-def entry(rng: np.random.Generator, edge: int, d: int = 3, lie: bool = False) -> GbpEntry:
-    a = rng.normal(size=(d, d))
-    point = pose(rng, planar=d == 3) if lie else rng.normal(size=d)
-    return GbpEntry(
-        edge=edge,
-        direction="f2v" if edge % 2 else "v2f",
+def block(rng: np.random.Generator, edges: list[int], d: int = 3, lie: bool = False) -> GbpBlock:
+    """A valid block: one message per edge, direction f2v for odd keys."""
+    n = len(edges)
+    a = rng.normal(size=(n, d, d))
+    point = np.stack([pose(rng, planar=d == 3) for _ in edges]) if lie else rng.normal(size=(n, d))
+    return GbpBlock(
+        edge=np.array(edges, dtype=np.int64),
+        direction=np.array([0 if e % 2 else 1 for e in edges], dtype=np.int64),
         point=point,
-        eta=rng.normal(size=d),
-        lam=a @ a.T,
+        eta=rng.normal(size=(n, d)),
+        lam=a @ np.swapaxes(a, -1, -2),
     )
 
 
@@ -151,11 +152,8 @@ def sample_messages() -> list[Any]:
         join_reply(rng, planar=False),
         join_reply(rng, planar=True),
         Step(step=0),
-        Iterate(
-            step=3,
-            iteration=29,
-            expect=[Expect(robot=0, senders=[1, 2]), Expect(robot=3, senders=[5])],
-        ),
+        Iterate.of(3, 29, {0: [1, 2], 3: [5], 4: []}),
+        Iterate(step=0, iteration=0),
         Stop(reason="done"),
         sense(rng, planar=False),
         sense(rng, planar=True),
@@ -166,16 +164,16 @@ def sample_messages() -> list[Any]:
             receiver=0,
             step=9,
             iteration=0,
-            entries=[
-                entry(rng, 2**62 + 1),
-                entry(rng, -(2**63), d=6, lie=True),
-                entry(rng, 17, d=3, lie=True),
-                GbpEntry(
-                    edge=5,
-                    direction="v2f",
-                    point=special,
-                    eta=special,
-                    lam=np.diag(special),
+            blocks=[
+                block(rng, [2**62 + 1, 3, 8]),
+                block(rng, [-(2**63), 2**63 - 1], d=6, lie=True),
+                block(rng, [17], d=3, lie=True),
+                GbpBlock(
+                    edge=np.array([5], dtype=np.int64),
+                    direction=np.array([1], dtype=np.int64),
+                    point=special[None],
+                    eta=special[None],
+                    lam=np.diag(special)[None],
                 ),
             ],
         ),
@@ -354,15 +352,15 @@ def test_json_round_trip(msg: Any) -> None:
 
 
 def test_arrays_are_read_only_views() -> None:
-    point = np.zeros(3)
-    e = GbpEntry(edge=1, direction="f2v", point=point, eta=np.ones(3), lam=np.eye(3))
+    point = np.zeros((1, 3))
+    e = GbpBlock(**(valid_block_kwargs() | {"point": point}))
     assert not e.point.flags.writeable and point.flags.writeable
     with pytest.raises(ValueError):
-        e.point[0] = 1.0
-    back = decode(encode(GbpBatch(sender=0, receiver=1, step=0, iteration=0, entries=[e])))
-    assert not back.entries[0].lam.flags.writeable
+        e.point[0, 0] = 1.0
+    back = decode(encode(GbpBatch(sender=0, receiver=1, step=0, iteration=0, blocks=[e])))
+    assert not back.blocks[0].lam.flags.writeable and not back.blocks[0].edge.flags.writeable
     with pytest.raises(ValidationError):
-        e.edge = 3  # type: ignore[misc]
+        e.edge = np.array([3])  # type: ignore[misc]
 
 
 def test_array_codec_handles_int64_any_strides_and_big_shapes() -> None:
@@ -377,48 +375,78 @@ def test_array_codec_handles_int64_any_strides_and_big_shapes() -> None:
 
 
 def test_gbp_batch_wire_size_is_close_to_payload() -> None:
+    """Ten R^3 messages: 1200 bytes of Gaussians, 160 of edge keys and directions, and a
+    fixed header (measured: 1412 bytes on the wire, 1.18x)."""
     rng = np.random.default_rng(1)
-    entries = [entry(rng, (1 << 40) + i) for i in range(10)]
-    batch = GbpBatch(sender=12, receiver=40, step=50, iteration=29, entries=entries)
-    payload = sum(e.point.nbytes + e.eta.nbytes + e.lam.nbytes for e in entries)
+    blocks = [block(rng, [(1 << 40) + i for i in range(10)])]
+    batch = GbpBatch(sender=12, receiver=40, step=50, iteration=29, blocks=blocks)
+    payload = sum(b.point.nbytes + b.eta.nbytes + b.lam.nbytes for b in blocks)
     assert payload == 10 * (3 + 3 + 9) * 8
-    assert len(encode(batch)) <= 1.3 * payload
+    assert len(encode(batch)) <= 1.2 * payload
 
 
 # ----------------------------------------------------------------------------- validation
 
 
-def valid_entry_kwargs() -> dict[str, Any]:
+def valid_block_kwargs(n: int = 1) -> dict[str, Any]:
     return {
-        "edge": 1,
-        "direction": "f2v",
-        "point": np.zeros(3),
-        "eta": np.zeros(3),
-        "lam": np.eye(3),
+        "edge": np.arange(1, n + 1, dtype=np.int64),
+        "direction": np.zeros(n, dtype=np.int64),
+        "point": np.zeros((n, 3)),
+        "eta": np.zeros((n, 3)),
+        "lam": np.tile(np.eye(3), (n, 1, 1)),
     }
+
+
+_ASYM = np.array([[[1.0, 0, 0], [0, 1, 0], [0, 0, 1]], [[1.0, 2.0, 0], [0, 1, 0], [0, 0, 1]]])
 
 
 @pytest.mark.parametrize(
     ("change", "field"),
     [
-        ({"point": np.array([0.0, np.nan, 0.0])}, "point"),
-        ({"eta": np.array([0.0, np.inf, 0.0])}, "eta"),
-        ({"lam": np.array([[1.0, 2.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])}, "symmetric"),
-        ({"lam": np.eye(4)}, "lam"),
-        ({"lam": np.ones((3, 2))}, "lam"),
-        ({"lam": np.eye(3, dtype=np.float32)}, "lam"),
-        ({"point": np.eye(4)}, "tangent dimension"),
-        ({"point": np.zeros((3, 2))}, "point"),
-        ({"eta": np.zeros((3, 1))}, "eta"),
-        ({"direction": "both"}, "direction"),
-        ({"edge": 2**63}, "edge"),
-        ({"edge": 1.0}, "edge"),
+        ({"point": np.array([[0.0, 0.0, 0.0], [0.0, np.nan, 0.0]])}, "point"),
+        ({"eta": np.array([[0.0, 0.0, 0.0], [0.0, np.inf, 0.0]])}, "eta"),
+        ({"lam": _ASYM}, r"lam\[1\] is not symmetric"),
+        ({"lam": np.tile(np.eye(4), (2, 1, 1))}, "lam"),
+        ({"lam": np.ones((2, 3, 2))}, "lam"),
+        ({"lam": np.tile(np.eye(3, dtype=np.float32), (2, 1, 1))}, "lam"),
+        ({"lam": np.eye(3)}, "lam"),
+        ({"point": np.tile(np.eye(4), (2, 1, 1))}, "tangent dimension"),
+        ({"point": np.zeros((2, 3, 2))}, "square"),
+        ({"point": np.zeros((3, 3))}, "point"),
+        ({"eta": np.zeros((2, 3, 1))}, "eta"),
+        ({"eta": np.zeros((0, 3)), "edge": np.zeros(0, np.int64)}, "empty"),
+        ({"direction": np.array([0, 2])}, r"direction\[1\] is 2"),
+        ({"direction": np.array([0.0, 1.0])}, "int64"),
+        ({"direction": np.array([0])}, "direction"),
+        ({"edge": np.array([1, 2], dtype=np.int32)}, "int64"),
+        ({"edge": [1, 2**63]}, "edge"),
+        ({"edge": np.array([1.0, 2.0])}, "edge"),
         ({"extra": 1}, "extra"),
     ],
 )
-def test_gbp_entry_rejects(change: dict[str, Any], field: str) -> None:
+def test_gbp_block_rejects(change: dict[str, Any], field: str) -> None:
     with pytest.raises(ValidationError, match=field):
-        GbpEntry(**(valid_entry_kwargs() | change))
+        GbpBlock(**(valid_block_kwargs(2) | change))
+
+
+def test_gbp_block_accepts_lists_outside_the_wire() -> None:
+    b = GbpBlock(
+        edge=[4, -5],
+        direction=[1, 0],
+        point=[[0.0] * 3] * 2,
+        eta=[[1.0] * 3] * 2,
+        lam=[np.eye(3)] * 2,
+    )
+    assert b.edge.dtype == np.int64 and b.n == 2 and b.lam.shape == (2, 3, 3)
+
+
+def test_iterate_lists_round_trip() -> None:
+    expect = {4: [0, 9, 2], 0: [], 7: [4]}
+    msg = decode(encode(Iterate.of(5, 2, expect)))
+    assert msg.expect() == expect
+    assert msg.expected(4) == [0, 9, 2] and msg.expected(0) == [] and msg.expected(3) == []
+    assert msg.includes(0) and msg.includes(7) and not msg.includes(3)
 
 
 def test_wrong_version_names_v() -> None:
@@ -455,8 +483,21 @@ def test_planar_sense_with_landmarks_round_trips() -> None:
         (lambda: Step(step=-1), "step"),
         (lambda: Step(step=True), "step"),
         (
-            lambda: Iterate(step=0, iteration=0, expect=[Expect(robot=0, senders=[1, 1])]),
-            "duplicate",
+            lambda: Iterate.of(0, 0, {0: [2], 1: [0, 2, 0]}),
+            "senders of robot 1 has a duplicate id 0",
+        ),
+        (lambda: Iterate.of(0, 0, {0: [-1]}), "negative"),
+        (
+            lambda: Iterate(step=0, iteration=0, robots=[1, 1], sender_start=[0, 0, 0], senders=[]),
+            "robots has duplicate",
+        ),
+        (
+            lambda: Iterate(step=0, iteration=0, robots=[1], sender_start=[0, 2], senders=[3]),
+            "rise from 0 to 1",
+        ),
+        (
+            lambda: Iterate(step=0, iteration=0, robots=[1], sender_start=[0], senders=[]),
+            "sender_start has shape",
         ),
         (lambda: Odometry(T=np.eye(4), sigma=np.ones(3)), "planarity"),
         (lambda: Odometry(T=np.diag([1.0, 1, 1, 2]), sigma=np.ones(6)), "bottom row"),
@@ -494,9 +535,9 @@ def test_planar_sense_with_landmarks_round_trips() -> None:
                 receiver=2,
                 step=0,
                 iteration=0,
-                entries=[GbpEntry(**valid_entry_kwargs())] * 2,
+                blocks=[GbpBlock(**valid_block_kwargs(2)), GbpBlock(**valid_block_kwargs(1))],
             ),
-            "duplicate",
+            r"duplicate \(edge, direction\) \(1, 'f2v'\)",
         ),
         (lambda: LinkState(step=0, loss=1.5), "loss"),
         (lambda: LinkState(step=0, comm_range=-1.0), "comm_range"),
@@ -534,13 +575,13 @@ def test_join_reply_consistency() -> None:
 
 def test_protocol_error_names_field_and_value() -> None:
     msg = GbpBatch(
-        sender=0, receiver=1, step=0, iteration=0, entries=[GbpEntry(**valid_entry_kwargs())]
+        sender=0, receiver=1, step=0, iteration=0, blocks=[GbpBlock(**valid_block_kwargs())]
     )
     wire = raw(encode(msg))
-    wire[6][0][3] = pack_array(np.array([0.0, np.nan, 1.0]))
+    wire[6][0][3] = pack_array(np.array([[0.0, np.nan, 1.0]]))
     with pytest.raises(ProtocolError) as info:
         decode(msgpack.packb(wire))
-    assert "gbp.entries.0.eta" in info.value.reason and "non-finite" in info.value.reason
+    assert "gbp.blocks.0.eta" in info.value.reason and "non-finite" in info.value.reason
     wire = raw(encode(Step(step=2)))
     wire[2] = "two"
     with pytest.raises(ProtocolError, match=r"step\.step: .*'two'"):
@@ -552,7 +593,7 @@ def test_protocol_error_names_field_and_value() -> None:
 
 def test_check_sender_and_key() -> None:
     rng = np.random.default_rng(5)
-    batch = GbpBatch(sender=4, receiver=2, step=0, iteration=0, entries=[entry(rng, 3)])
+    batch = GbpBatch(sender=4, receiver=2, step=0, iteration=0, blocks=[block(rng, [3])])
     check_sender(batch, 4)
     with pytest.raises(ProtocolError, match="sender"):
         check_sender(batch, 5)
@@ -691,7 +732,7 @@ def test_decode_rejects_non_finite_arrays(data: bytes, draw: st.DataObject) -> N
         return
     path = draw.draw(st.sampled_from(paths))
     arr = unpack_array(_get(wire, path).data).copy()
-    if arr.size == 0:
+    if arr.size == 0 or arr.dtype.kind != "f":  # int64 arrays (edge keys) cannot hold nan
         return
     idx = draw.draw(st.integers(0, arr.size - 1))
     arr.flat[idx] = draw.draw(st.sampled_from([math.nan, math.inf, -math.inf]))
@@ -746,3 +787,60 @@ def test_decode_rejects_wrong_input_types_and_oversize() -> None:
         decode(msgpack.packb(["step", 1, msgpack.ExtType(5, b"x")]))
     with pytest.raises(ProtocolError, match="data bytes"):
         decode(msgpack.packb(["step", 1, msgpack.ExtType(EXT_NDARRAY, b"\x01\x03" + b"\0" * 8)]))
+
+
+# ----------------------------------------------------------------------------- fast path
+
+GBP_ENCODED = [d for d, m in zip(ENCODED, sample_messages(), strict=True) if m.kind == "gbp"]
+
+
+def _schema_path(obj: Any) -> GbpBatch | None:
+    try:
+        return GbpBatch.model_validate(obj, context={"wire": True})
+    except ValidationError:
+        return None
+
+
+def _unpacked(data: bytes) -> Any:
+    from protocol.codec import _ext_hook
+
+    return msgpack.unpackb(data, ext_hook=_ext_hook, raw=False)
+
+
+def test_fast_path_takes_valid_batches() -> None:
+    from protocol.fast import gbp_batch
+
+    for data in GBP_ENCODED:
+        obj = _unpacked(data)
+        fast = gbp_batch(obj)
+        assert fast is not None and fast == _schema_path(obj)
+        assert all(not a.flags.writeable for b in fast.blocks for a in (b.edge, b.lam))
+
+
+@HYP
+@given(st.sampled_from(GBP_ENCODED), st.data())
+def test_fast_path_accepts_only_what_the_schema_accepts(data: bytes, draw: st.DataObject) -> None:
+    """Mutated batches (any node replaced by a random value, or one array entry set to a
+    special value): whatever the fast path accepts, the schema accepts and builds equal."""
+    from protocol.fast import gbp_batch
+
+    wire = raw(data)
+    if draw.draw(st.booleans()):
+        wire = mutate(wire, draw.draw)
+    elif paths := list(_ext_paths(wire, ())):
+        path = draw.draw(st.sampled_from(paths))
+        arr = unpack_array(_get(wire, path).data).copy()
+        if arr.size:
+            idx = draw.draw(st.integers(0, arr.size - 1))
+            special = [2, -1, 0, 2**62] if arr.dtype.kind == "i" else [math.nan, 1e300, -0.5]
+            arr.flat[idx] = draw.draw(st.sampled_from(special))
+            _set(wire, path, pack_array(arr))
+    try:
+        obj = _unpacked(msgpack.packb(wire))
+    except Exception:  # noqa: BLE001 - not decodable at all: nothing to compare
+        return
+    if not isinstance(obj, list):
+        return
+    fast = gbp_batch(obj)
+    if fast is not None:
+        assert fast == _schema_path(obj)

@@ -583,19 +583,50 @@ class FactorGraph:
 
     def receive(self, space: str, direction: int, ekey: int, point, eta, lam) -> bool:
         """Store one delivered remote message; False if this graph has no such edge side."""
+        return (
+            self.receive_many(
+                space,
+                np.array([direction]),
+                np.array([ekey], dtype=np.int64),
+                np.asarray(point)[None],
+                np.asarray(eta)[None],
+                np.asarray(lam)[None],
+            )
+            == 1
+        )
+
+    def receive_many(
+        self,
+        space: str,
+        direction: np.ndarray,
+        ekeys: np.ndarray,
+        point: np.ndarray,
+        eta: np.ndarray,
+        lam: np.ndarray,
+    ) -> int:
+        """Store delivered remote messages (row ``i``: ``direction[i]`` on edge ``ekeys[i]``
+        of ``space``; the (edge, direction) pairs are distinct, as in one GBP batch). Rows
+        without a matching remote edge side in this graph are ignored. Returns how many were
+        stored."""
         es = self.edges.get(space)
-        if es is None or ekey not in es.index:
-            return False
-        j = es.index[ekey]
+        if es is None or len(ekeys) == 0:
+            return 0
+        get = es.index.get
+        j = np.fromiter((get(k, -1) for k in ekeys.tolist()), np.int64, len(ekeys))
         t = es.t
-        if direction == F2V and t["var"][j] >= 0 and t["remote"][j]:
-            pre = "f2v_in"
-        elif direction == V2F and t["has_factor"][j] and t["remote"][j]:
-            pre = "v2f_in"
-        else:
-            return False
-        t[pre + "_pt"][j] = point
-        t[pre + "_eta"][j] = eta
-        t[pre + "_lam"][j] = lam
-        t[pre + "_ok"][j] = True
-        return True
+        jj = np.maximum(j, 0)
+        hit = (j >= 0) & t["remote"][jj]
+        n = 0
+        for pre, sel in (
+            ("f2v_in", hit & (direction == F2V) & (t["var"][jj] >= 0)),
+            ("v2f_in", hit & (direction == V2F) & t["has_factor"][jj]),
+        ):
+            if not sel.any():
+                continue
+            rows = j[sel]
+            t[pre + "_pt"][rows] = point[sel]
+            t[pre + "_eta"][rows] = eta[sel]
+            t[pre + "_lam"][rows] = lam[sel]
+            t[pre + "_ok"][rows] = True
+            n += int(sel.sum())
+        return n

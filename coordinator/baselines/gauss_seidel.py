@@ -74,6 +74,7 @@ class GSSettings:
     mu_factor: float = 10.0
     mu_min: float = 1e-9
     max_tries: int = 8
+    relinearise: bool = True  # False: Choudhary et al.'s single linearisation
 
     def __post_init__(self) -> None:
         if not 0.0 < self.omega < 2.0:
@@ -247,6 +248,66 @@ def _linearise(
     return b.ftype.linearise(X, {k: v[idx] for k, v in b.c_arr.items()})
 
 
+def normal_equations(
+    prob: BlockProblem,
+    items: dict[str, np.ndarray],
+    P: np.ndarray,
+    Q: np.ndarray,
+    s: GSSettings,
+    offsets: Callable[[Any, np.ndarray], np.ndarray],
+    dim: int,
+) -> tuple[sp.csc_matrix, np.ndarray, dict[str, np.ndarray], float]:
+    """Gauss-Newton normal equations ``H d = -g`` of the factors ``items`` (factor name ->
+    instance indices) at the estimates ``P, Q``: ``H = sum J^T W J``, ``g = sum J^T W r``
+    with ``W = w L`` (``w`` the frozen DCS weight when robust). ``offsets(space, rows)`` places
+    each slot's variable in the ``dim``-long tangent vector, ``-1`` for a variable held fixed.
+    Returns ``(H, g, weights, cost)`` with ``cost = sum w r^T L r``."""
+    g = np.zeros(dim)
+    rows_h: list[np.ndarray] = []
+    cols_h: list[np.ndarray] = []
+    vals_h: list[np.ndarray] = []
+    weights: dict[str, np.ndarray] = {}
+    cost = 0.0
+    for name, idx in items.items():
+        b = prob.batches[name]
+        r, J = _linearise(prob, b, idx, P, Q)
+        L = b.L_arr[idx]
+        E = np.einsum("ni,nij,nj->n", r, L, r)
+        w = np.ones_like(E)
+        if s.robust and b.ftype.robust:
+            w = np.minimum(1.0, 2.0 * s.dcs_phi / (s.dcs_phi + E)) ** 2
+        weights[name] = w
+        cost += float(np.sum(w * E))
+        W = w[:, None, None] * L
+        WJ = W @ J
+        Wr = np.einsum("nij,nj->ni", W, r)
+        col0 = np.cumsum([0] + [sp_.dim for sp_ in b.ftype.slots])
+        offs = [offsets(sp_, b.slot_rows[k][idx]) for k, sp_ in enumerate(b.ftype.slots)]
+        for a, spa in enumerate(b.ftype.slots):
+            Ja = J[:, :, col0[a] : col0[a + 1]]
+            sel = np.flatnonzero(offs[a] >= 0)
+            if len(sel) == 0:
+                continue
+            ga = np.einsum("nij,ni->nj", Ja[sel], Wr[sel])
+            np.add.at(g, offs[a][sel][:, None] + np.arange(spa.dim), ga)
+            for c, spc in enumerate(b.ftype.slots):
+                both = np.flatnonzero((offs[a] >= 0) & (offs[c] >= 0))
+                if len(both) == 0:
+                    continue
+                Jc_w = WJ[both][:, :, col0[c] : col0[c + 1]]
+                blk = np.swapaxes(Ja[both], -1, -2) @ Jc_w  # (n, da, dc)
+                ra = offs[a][both][:, None, None] + np.arange(spa.dim)[None, :, None]
+                cc = offs[c][both][:, None, None] + np.arange(spc.dim)[None, None, :]
+                rows_h.append(np.broadcast_to(ra, blk.shape).ravel())
+                cols_h.append(np.broadcast_to(cc, blk.shape).ravel())
+                vals_h.append(blk.ravel())
+    H = sp.coo_matrix(
+        (np.concatenate(vals_h), (np.concatenate(rows_h), np.concatenate(cols_h))),
+        shape=(dim, dim),
+    ).tocsc()
+    return H, g, weights, cost
+
+
 class BlockSolver:
     """Sweeps of block GS / SOR on a :class:`BlockProblem` (the estimates are updated in it)."""
 
@@ -255,13 +316,6 @@ class BlockSolver:
         self.mu = np.full(prob.n, s.mu_init)
         self.accepted = 0
         self.rejected = 0
-
-    def _weights(self, b: _Batch, r: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        E = np.einsum("ni,nij,nj->n", r, L, r)
-        w = np.ones_like(E)
-        if self.s.robust and b.ftype.robust:
-            w = np.minimum(1.0, 2.0 * self.s.dcs_phi / (self.s.dcs_phi + E)) ** 2
-        return E, w
 
     def _cost(self, i: int, P: np.ndarray, Q: np.ndarray, weights: dict[str, np.ndarray]) -> float:
         prob = self.prob
@@ -277,49 +331,11 @@ class BlockSolver:
         """One damped Gauss-Newton step on robot ``i``'s block; True if it was accepted."""
         prob, s = self.prob, self.s
         D = int(prob.dim[i])
-        g = np.zeros(D)
-        rows_h: list[np.ndarray] = []
-        cols_h: list[np.ndarray] = []
-        vals_h: list[np.ndarray] = []
-        weights: dict[str, np.ndarray] = {}
-        cost0 = 0.0
-        for name, idx in prob.touch[i].items():
-            b = prob.batches[name]
-            r, J = _linearise(prob, b, idx, prob.P, prob.Q)
-            L = b.L_arr[idx]
-            E, w = self._weights(b, r, L)
-            weights[name] = w
-            cost0 += float(np.sum(w * E))
-            W = w[:, None, None] * L
-            WJ = W @ J
-            Wr = np.einsum("nij,nj->ni", W, r)
-            col0 = np.cumsum([0] + [sp_.dim for sp_ in b.ftype.slots])
-            own, offs = [], []
-            for k, sp_ in enumerate(b.ftype.slots):
-                rk = b.slot_rows[k][idx]
-                own.append(prob._owner(sp_, rk) == i)
-                offs.append(prob._offsets(sp_, rk))
-            for a, spa in enumerate(b.ftype.slots):
-                Ja = J[:, :, col0[a] : col0[a + 1]]
-                sel = np.flatnonzero(own[a])
-                if len(sel) == 0:
-                    continue
-                ga = np.einsum("nij,ni->nj", Ja[sel], Wr[sel])
-                np.add.at(g, offs[a][sel][:, None] + np.arange(spa.dim), ga)
-                for c, spc in enumerate(b.ftype.slots):
-                    both = np.flatnonzero(own[a] & own[c])
-                    if len(both) == 0:
-                        continue
-                    Jc_w = WJ[both][:, :, col0[c] : col0[c + 1]]
-                    blk = np.swapaxes(Ja[both], -1, -2) @ Jc_w  # (n, da, dc)
-                    ra = offs[a][both][:, None, None] + np.arange(spa.dim)[None, :, None]
-                    cc = offs[c][both][:, None, None] + np.arange(spc.dim)[None, None, :]
-                    rows_h.append(np.broadcast_to(ra, blk.shape).ravel())
-                    cols_h.append(np.broadcast_to(cc, blk.shape).ravel())
-                    vals_h.append(blk.ravel())
-        H = sp.coo_matrix(
-            (np.concatenate(vals_h), (np.concatenate(rows_h), np.concatenate(cols_h))), shape=(D, D)
-        ).tocsc()
+
+        def local(space, rows: np.ndarray) -> np.ndarray:  # noqa: ANN001
+            return np.where(prob._owner(space, rows) == i, prob._offsets(space, rows), -1)
+
+        H, g, weights, cost0 = normal_equations(prob, prob.touch[i], prob.P, prob.Q, s, local, D)
         diag = H.diagonal().copy()
         diag[diag <= 0] = 1.0
         ps, qs = prob.own_poses[i], prob.own_points[i]
@@ -352,6 +368,58 @@ class BlockSolver:
             self.update_robot(i)
 
 
+class LinearBlockSolver:
+    """Choudhary et al.'s distributed Gauss-Seidel / SOR: one linearisation, linear sweeps.
+
+    Their pose stage is a single Gauss-Newton step whose linear system is solved by block
+    sweeps over the robots. Here the whole graph is linearised once at the initial guess
+    (dead reckoning, factory calibration), ``H d = -g``; sweep ``k`` updates each robot's
+    block in order, ``d_i <- (1 - omega) d_i + omega H_ii^-1 (-g_i - sum_{j != i} H_ij d_j)``
+    (the neighbours' latest ``d_j``), and the estimate after it is ``X_0 (+) d``. The sweeps
+    converge to the Gauss-Newton step, not to the non-linear optimum."""
+
+    def __init__(self, prob: BlockProblem, s: GSSettings) -> None:
+        self.prob, self.s = prob, s
+        base = np.concatenate([[0], np.cumsum(prob.dim)])
+        self.base = base
+
+        def glob(space, rows: np.ndarray) -> np.ndarray:  # noqa: ANN001
+            return base[prob._owner(space, rows)] + prob._offsets(space, rows)
+
+        every = {name: np.arange(len(b.L_arr)) for name, b in prob.batches.items()}
+        self.P0, self.Q0 = prob.P.copy(), prob.Q.copy()
+        H, self.g, _, _ = normal_equations(prob, every, self.P0, self.Q0, s, glob, int(base[-1]))
+        H = H.tocsr()
+        self.rows = [H[base[i] : base[i + 1]] for i in range(prob.n)]
+        self.lu = [
+            spla.splu(H[base[i] : base[i + 1], base[i] : base[i + 1]].tocsc())
+            for i in range(prob.n)
+        ]
+        self.d = np.zeros(int(base[-1]))
+        self.accepted = self.rejected = 0  # no line search: every update is taken
+
+    def sweep(self) -> None:
+        prob, d, w = self.prob, self.d, self.s.omega
+        for i in range(prob.n):
+            lo, hi = self.base[i], self.base[i + 1]
+            # H_ii^-1 (-g_i - sum_{j != i} H_ij d_j) = H_ii^-1 (-g_i - H_i. d) + d_i
+            d_gs = self.lu[i].solve(-self.g[lo:hi] - self.rows[i] @ d) + d[lo:hi]
+            d[lo:hi] = (1.0 - w) * d[lo:hi] + w * d_gs
+            self.accepted += 1
+        self._apply()
+
+    def _apply(self) -> None:
+        prob, d = self.prob, self.d
+        for i in range(prob.n):
+            ps, qs = prob.own_poses[i], prob.own_points[i]
+            lo = self.base[i]
+            if len(ps):
+                dp = d[lo + prob.pose_off[ps][:, None] + np.arange(6)]
+                prob.P[ps] = SE3.retract(self.P0[ps], dp)
+            if len(qs):
+                prob.Q[qs] = self.Q0[qs] + d[lo + prob.point_off[qs][:, None] + np.arange(3)]
+
+
 def solve_block(
     world: World,
     sensing: list[list[Sensing]],
@@ -367,7 +435,7 @@ def solve_block(
     s = settings or GSSettings()
     t0 = time.perf_counter()
     prob = BlockProblem(world, sensing, s.calib, s.calib_sigma)
-    solver = BlockSolver(prob, s)
+    solver = BlockSolver(prob, s) if s.relinearise else LinearBlockSolver(prob, s)
     gt = world.truth()
     history = [metrics(*prob.estimates(), *gt)]
     if on_sweep is not None:
