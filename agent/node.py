@@ -52,7 +52,6 @@ from agent.transport import (  # noqa: E402
     Inbox,
     LinkView,
     PeerCounts,
-    make_batch,
     payload_bytes,
 )
 
@@ -156,7 +155,7 @@ class Agent:
     def __init__(self, cfg: AgentConfig, session: zenoh.Session) -> None:
         self.cfg = cfg
         self.session = session
-        self.q: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self.q: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         self.robot: Any = None  # Robot, or PlanarRobot when the JoinReply is planar
         self.planar = False
         self.id: int | None = None
@@ -201,7 +200,7 @@ class Agent:
             self.dead.discard(rid)
 
     def _enqueue(self, sample: zenoh.Sample) -> None:
-        self.q.put((str(sample.key_expr), bytes(sample.payload.to_bytes())))
+        self.q.put((str(sample.key_expr), sample.payload.to_bytes()))
 
     def _decode(self, key: str, data: bytes) -> Any | None:
         try:
@@ -553,7 +552,7 @@ class Agent:
                 dropped += n_msgs
                 per_peer[str(peer)] = {"dropped": n_msgs}
                 continue
-            data = P.encode(make_batch(self.id, peer, t, k, blocks))
+            data = P.encode_gbp_batch(self.id, peer, t, k, blocks)
             delay = self.links.delay_s(self.id, peer, t, k)
             if delay > 0.0:
                 if self.delay_line is None:

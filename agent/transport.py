@@ -127,24 +127,6 @@ class Inbox:
         return out
 
 
-def make_batch(me: int, peer: int, step: int, it: int, blocks: list[Block]) -> P.GbpBatch:
-    """Build the wire message without re-validating what this robot computed itself."""
-    return P.GbpBatch.model_construct(
-        v=P.PROTOCOL_VERSION,
-        kind="gbp",
-        sender=me,
-        receiver=peer,
-        step=step,
-        iteration=it,
-        blocks=[
-            P.GbpBlock.model_construct(
-                edge=b.edge, direction=b.direction, point=b.point, eta=b.eta, lam=b.lam
-            )
-            for b in blocks
-        ],
-    )
-
-
 def payload_bytes(blocks: list[Block]) -> int:
     """Bytes of the Gaussians themselves (point, eta, Lambda as float64)."""
     return sum(8 * (b.point.size + b.eta.size + b.lam.size) for b in blocks)

@@ -53,6 +53,13 @@ def main() -> None:
         g.factor_messages(lam_j, eta_j, in_lam, in_eta, offs)
         if len(dims) > 1:
             g.marginal(lam_j, eta_j, slice(0, dims[0]), np.r_[dims[0] : D])
+    from agent.gbp.settings import GBPSettings
+
+    for m in (2, 3):
+        for robust in (False, True):
+            g.energy_regulariser(
+                spd(m), rng.normal(size=(n, m)), np.zeros(n), np.ones(n), GBPSettings(), robust
+            )
     kernels.uniform(0, np.arange(3, dtype=np.int64), 1, 2, 3)
     print(f"gbp-swarm: kernels ready ({time.perf_counter() - t0:.1f} s)")
 

@@ -1,8 +1,8 @@
 """Benchmark: what one agent's iteration costs, part by part, without processes or Zenoh.
 
 Every robot gets its own graph, as in ``swarm-agent``; after each iteration its remote
-messages take the agent's own path (``exchange.outgoing``, ``transport.make_batch``,
-``protocol.encode``, ``protocol.decode``, ``Inbox``, ``exchange.incoming``) to the peer's
+messages take the agent's own path (``exchange.outgoing``, ``protocol.encode_gbp_batch``,
+``protocol.decode``, ``Inbox``, ``exchange.incoming``) to the peer's
 graph in the same process, so the times are the CPU cost of each part with nothing else
 running. The world and GBP settings are those of ``swarm sim`` (all links up, no loss).
 Prints the median per agent-iteration over the last ``--window`` steps, in microseconds.
@@ -22,7 +22,7 @@ import protocol as P
 from agent.exchange import incoming, neighbours, outgoing
 from agent.gbp.settings import GBPSettings
 from agent.robot import Robot
-from agent.transport import Inbox, make_batch
+from agent.transport import Inbox
 from coordinator.sim import feed, start_info
 from coordinator.world import World, WorldConfig
 
@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> None:
                 for peer in sorted(neighbours(r.graph, r.id)):
                     blocks = out.get(peer, [])
                     n_msgs += sum(b.n for b in blocks)
-                    wire.append((peer, P.encode(make_batch(r.id, peer, t, k, blocks))))
+                    wire.append((peer, P.encode_gbp_batch(r.id, peer, t, k, blocks)))
                 t4 = clock()
                 if timed:
                     times["incoming"].append(t1 - t0)

@@ -9,7 +9,7 @@ the reverse). Typical receiver::
 Typical sender: ``session.put(key_for(run, msg), encode(msg))``.
 """
 
-from protocol.codec import EXT_NDARRAY, MAX_MESSAGE_BYTES, decode, encode
+from protocol.codec import EXT_NDARRAY, MAX_MESSAGE_BYTES, decode, encode, encode_gbp_batch
 from protocol.errors import KeyExprError, ProtocolError
 from protocol.keys import (
     CTL_KINDS,
@@ -93,6 +93,7 @@ __all__ = [
     "decode",
     "fault_key",
     "encode",
+    "encode_gbp_batch",
     "gbp_inbox",
     "gbp_key",
     "join_key",

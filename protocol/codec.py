@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Iterable
 from typing import Any
 
 import msgpack
@@ -32,7 +33,15 @@ from protocol.fast import gbp_batch
 from protocol.messages import MESSAGE_TYPES, Message, MessageBase, wire_fields
 from protocol.version import PROTOCOL_VERSION
 
-__all__ = ["EXT_NDARRAY", "MAX_MESSAGE_BYTES", "decode", "encode", "pack_array", "unpack_array"]
+__all__ = [
+    "EXT_NDARRAY",
+    "MAX_MESSAGE_BYTES",
+    "decode",
+    "encode",
+    "encode_gbp_batch",
+    "pack_array",
+    "unpack_array",
+]
 
 EXT_NDARRAY = 1
 #: Largest payload :func:`decode` looks at.
@@ -146,6 +155,28 @@ def encode(msg: BaseModel) -> bytes:
         return msgpack.packb(_to_wire(msg), use_bin_type=True)
     except (TypeError, ValueError, OverflowError) as exc:
         raise ProtocolError(f"{msg.kind}: cannot encode ({exc})") from None
+
+
+def encode_gbp_batch(
+    sender: int, receiver: int, step: int, iteration: int, blocks: Iterable[Any]
+) -> bytes:
+    """The bytes :func:`encode` gives for ``GbpBatch(sender, receiver, step, iteration,
+    blocks)``, without building the model: for the sender's own arrays, which it does not
+    re-validate (``blocks``: anything with ``edge``, ``direction``, ``point``, ``eta`` and
+    ``lam`` arrays, as :class:`~protocol.messages.GbpBlock`)."""
+    wire = [
+        [
+            pack_array(b.edge),
+            pack_array(b.direction),
+            pack_array(b.point),
+            pack_array(b.eta),
+            pack_array(b.lam),
+        ]
+        for b in blocks
+    ]
+    return msgpack.packb(
+        ["gbp", PROTOCOL_VERSION, sender, receiver, step, iteration, wire], use_bin_type=True
+    )
 
 
 def _format(kind: str, err: ValidationError) -> str:

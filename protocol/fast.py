@@ -22,6 +22,20 @@ _F8 = np.dtype("<f8")
 _I8 = np.dtype("<i8")
 
 
+_setattr = object.__setattr__
+
+
+def _bare(cls: type, fields: dict[str, Any]) -> Any:
+    """What ``cls.model_construct(**fields)`` builds for these models (every field given,
+    no extras, no private attributes), without its per-call bookkeeping."""
+    m = object.__new__(cls)
+    _setattr(m, "__dict__", fields)
+    _setattr(m, "__pydantic_fields_set__", set(fields))
+    _setattr(m, "__pydantic_extra__", None)
+    _setattr(m, "__pydantic_private__", None)
+    return m
+
+
 def _nonneg(x: Any) -> bool:
     return type(x) is int and 0 <= x <= INT64_MAX
 
@@ -57,7 +71,9 @@ def _block(fields: Any) -> GbpBlock | None:
         return None
     if _asymmetric_row(lam) is not None:
         return None
-    return GbpBlock.model_construct(edge=edge, direction=direction, point=point, eta=eta, lam=lam)
+    return _bare(
+        GbpBlock, {"edge": edge, "direction": direction, "point": point, "eta": eta, "lam": lam}
+    )
 
 
 def gbp_batch(obj: list[Any]) -> GbpBatch | None:
@@ -83,12 +99,15 @@ def gbp_batch(obj: list[Any]) -> GbpBatch | None:
     for b in blocks:  # read-only, as the schema's arrays are
         for a in (b.edge, b.direction, b.point, b.eta, b.lam):
             a.flags.writeable = False
-    return GbpBatch.model_construct(
-        v=v,
-        kind="gbp",
-        sender=sender,
-        receiver=receiver,
-        step=step,
-        iteration=iteration,
-        blocks=blocks,
+    return _bare(
+        GbpBatch,
+        {
+            "v": v,
+            "kind": "gbp",
+            "sender": sender,
+            "receiver": receiver,
+            "step": step,
+            "iteration": iteration,
+            "blocks": blocks,
+        },
     )

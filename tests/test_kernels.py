@@ -445,3 +445,27 @@ def test_determinism_batch_size_and_position() -> None:
     _check_batch_invariant(lambda a: (kernels.jr_inv(6, a),), [a], n)
     _check_batch_invariant(lambda X, P: (kernels.minus(6, X, P),), [X, P], n)
     _check_batch_invariant(lambda P, a: (kernels.plus(P, a),), [P, a], n)
+
+
+@FAST
+@given(seed=st.integers(0, 2**32 - 1), m=st.integers(1, 6), robust=st.booleans())
+def test_energy_regulariser(seed: int, m: int, robust: bool) -> None:
+    """Energy, eq. 11 regulariser and DCS weight: kernel equal to the numpy reference (to
+    rounding), including the nan ``prev`` of a factor's first iteration, the cap and a
+    factor whose energy rises."""
+    from agent.gbp.settings import GBPSettings
+
+    rng = np.random.default_rng(seed)
+    n = 40
+    A = rng.normal(size=(n, m, m))
+    L = A @ np.swapaxes(A, -1, -2) + np.eye(m)
+    r = rng.normal(size=(n, m)) * rng.choice([0.01, 1.0, 30.0], size=(n, 1))
+    prev = np.einsum("ni,nij,nj->n", r, L, r) * rng.choice([0.5, 1.0, 2.0, np.nan], size=n)
+    lam = rng.choice([1e-3, 1.0, 9.99, 10.0], size=n)
+    lam0 = lam.copy()
+    for s in (GBPSettings(), GBPSettings(lambda_max=None)):
+        got = g.energy_regulariser(L, r, prev, lam, s, robust)
+        ref = g.energy_regulariser_numpy(L, r, prev, lam, s, robust)
+        for a, b in zip(got, ref, strict=True):
+            assert rel(a, b) < TOL
+    assert np.array_equal(lam, lam0)  # inputs untouched: the kernel updates a copy

@@ -47,7 +47,7 @@ from protocol import (
     message_adapter,
     parse,
 )
-from protocol.codec import EXT_NDARRAY, pack_array, unpack_array
+from protocol.codec import EXT_NDARRAY, encode_gbp_batch, pack_array, unpack_array
 
 # Any warning (e.g. numpy overflow while validating garbage) is a failure: receivers must
 # reject quietly, with a ProtocolError only.
@@ -812,9 +812,19 @@ def test_fast_path_takes_valid_batches() -> None:
 
     for data in GBP_ENCODED:
         obj = _unpacked(data)
-        fast = gbp_batch(obj)
-        assert fast is not None and fast == _schema_path(obj)
+        fast, schema = gbp_batch(obj), _schema_path(obj)
+        assert fast is not None and fast == schema
         assert all(not a.flags.writeable for b in fast.blocks for a in (b.edge, b.lam))
+        assert fast.model_fields_set == schema.model_fields_set
+        assert repr(fast) == repr(schema) and encode(fast) == data
+
+
+def test_encode_gbp_batch_is_encode_of_the_model() -> None:
+    for data in GBP_ENCODED:
+        msg = decode(data)
+        assert encode_gbp_batch(msg.sender, msg.receiver, msg.step, msg.iteration, msg.blocks) == (
+            encode(msg)
+        )
 
 
 @HYP

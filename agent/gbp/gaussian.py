@@ -10,6 +10,7 @@ import numpy as np
 
 from agent.gbp import kernels
 from agent.gbp.kernels import JITTER, JITTER_ABS
+from agent.gbp.settings import GBPSettings
 from agent.gbp.spaces import Space
 
 __all__ = [
@@ -328,6 +329,65 @@ def marginal(
     if shape is None:
         return eta_m, lam_m
     return eta_m.reshape(shape + (nk,)), lam_m.reshape(shape + (nk, nk))
+
+
+def energy_regulariser_numpy(
+    L: np.ndarray,
+    r: np.ndarray,
+    prev: np.ndarray,
+    lam: np.ndarray,
+    s: GBPSettings,
+    robust: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per factor: ``L r``, the energy ``E = r^T L r``, the new regulariser of eq. 11
+    (``lam * lambda_up`` if E rose by more than ``lambda_eps`` since ``prev``, else
+    ``lam / lambda_down``; unchanged where ``prev`` is nan; capped at ``lambda_max``) and the
+    DCS weight ``s^2`` with ``s = min(1, 2 Phi / (Phi + E))`` (1 unless ``robust``).
+    Returns ``(Lr, E, lam, w)``."""
+    Lr = np.einsum("nij,nj->ni", L, r)
+    E = np.einsum("ni,ni->n", r, Lr)
+    rise = (E - prev) > s.lambda_eps
+    lam = np.where(~np.isnan(prev), np.where(rise, lam * s.lambda_up, lam / s.lambda_down), lam)
+    if s.lambda_max is not None:
+        lam = np.minimum(lam, s.lambda_max)
+    w = np.ones_like(E)
+    if robust:
+        w = np.minimum(1.0, 2.0 * s.dcs_phi / (s.dcs_phi + E)) ** 2
+    return Lr, E, lam, w
+
+
+def energy_regulariser(
+    L: np.ndarray,
+    r: np.ndarray,
+    prev: np.ndarray,
+    lam: np.ndarray,
+    s: GBPSettings,
+    robust: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """See :func:`energy_regulariser_numpy` (one kernel call instead of a dozen numpy ones)."""
+    if not USE_KERNELS:
+        return energy_regulariser_numpy(L, r, prev, lam, s, robust)
+    rc = _c(r)
+    n, m = rc.shape
+    Lr, E, w = np.empty((n, m)), np.empty(n), np.empty(n)
+    lam = np.array(lam, dtype=np.float64)  # updated in place: a fresh copy
+    cap = np.inf if s.lambda_max is None else float(s.lambda_max)
+    kernels.energy_regulariser_kernel(
+        _c(L),
+        rc,
+        _c(prev),
+        lam,
+        float(s.lambda_up),
+        float(s.lambda_down),
+        float(s.lambda_eps),
+        cap,
+        bool(robust),
+        float(s.dcs_phi),
+        Lr,
+        E,
+        w,
+    )
+    return Lr, E, lam, w
 
 
 def factor_joint(

@@ -32,7 +32,14 @@ import numpy as np
 
 from agent.factors.base import FactorType
 from agent.gbp import kernels, keys
-from agent.gbp.gaussian import factor_joint, factor_messages, solve, transport, transport_by_step
+from agent.gbp.gaussian import (
+    energy_regulariser,
+    factor_joint,
+    factor_messages,
+    solve,
+    transport,
+    transport_by_step,
+)
 from agent.gbp.settings import GBPSettings
 from agent.gbp.spaces import SPACES, Space
 from agent.gbp.table import Table
@@ -163,6 +170,8 @@ class FactorBlock:
         for name, shape in ftype.consts.items():
             cols["c_" + name] = (shape, np.float64, 0.0)
         self.t = Table(cols)
+        #: where each slot's variable starts in the factor's stacked tangent vector
+        self.offs = np.cumsum([0] + [sp.dim for sp in ftype.slots])
 
 
 @dataclass
@@ -299,28 +308,18 @@ class FactorGraph:
         consts = {k: t["c_" + k][idx] for k in ft.consts}
         r, J = ft.linearise(X, consts)
         L = t["L"][idx]
-        Lr = np.einsum("nij,nj->ni", L, r)
-        E = np.einsum("ni,ni->n", r, Lr)
-        # adaptive regulariser, eq. 11
-        prev = t["E_prev"][idx]
-        lam = t["lam"][idx]
-        has_prev = ~np.isnan(prev)
-        rise = (E - prev) > s.lambda_eps
-        lam = np.where(has_prev, np.where(rise, lam * s.lambda_up, lam / s.lambda_down), lam)
-        if s.lambda_max is not None:
-            lam = np.minimum(lam, s.lambda_max)
+        # energy, adaptive regulariser (eq. 11) and DCS weight (information scaled by s^2)
+        Lr, E, lam, w = energy_regulariser(
+            L, r, t["E_prev"][idx], t["lam"][idx], s, s.robust and ft.robust
+        )
         t["lam"][idx] = lam
         t["E_prev"][idx] = E
         t["E"][idx] = E
         st.energy += float(E.sum())
         st.max_lambda = max(st.max_lambda, float(lam.max()))
-        # DCS robust kernel: information scaled by s^2
-        w = np.ones_like(E)
-        if s.robust and ft.robust:
-            w = np.minimum(1.0, 2.0 * s.dcs_phi / (s.dcs_phi + E)) ** 2
         # joint w J^T L J + lam I, -w J^T L r plus the incoming messages; then, per slot,
         # joint minus its own incoming message, Schur onto the slot (one kernel each)
-        offs = np.cumsum([0] + [sp.dim for sp in ft.slots])
+        offs = blk.offs
         in_lam = [es.t["v2f_in_lam"][e] for es, e in zip(stores, eidx, strict=True)]
         in_eta = [es.t["v2f_in_eta"][e] for es, e in zip(stores, eidx, strict=True)]
         lam_j, eta_j = factor_joint(J, L, Lr, w, lam, in_lam, in_eta, offs)
@@ -333,10 +332,15 @@ class FactorGraph:
             et["f2v_out_eta"][e] = eta_m
             et["f2v_out_lam"][e] = lam_m
             et["f2v_out_ok"][e] = True
-            # local edges deliver at once, unless dropped
-            loc = ~et["remote"][e] & et["has_factor"][e]
-            loc &= ~self._dropped(et["key"][e], F2V, step, it, s.dropout_internal)
+            # local edges deliver at once, unless dropped (a factor's own edges all have
+            # their factor here; the dropout draws are keyed, so drawing only for the local
+            # ones decides exactly as drawing for all)
+            loc = np.flatnonzero(~et["remote"][e])
+            if len(loc) == 0:
+                continue
             d = e[loc]
+            kept = ~self._dropped(et["key"][d], F2V, step, it, s.dropout_internal)
+            loc, d = loc[kept], d[kept]
             et["f2v_in_pt"][d] = X[k][loc]
             et["f2v_in_eta"][d] = eta_m[loc]
             et["f2v_in_lam"][d] = lam_m[loc]
@@ -376,9 +380,10 @@ class FactorGraph:
         et["v2f_out_eta"][o] = out_eta
         et["v2f_out_lam"][o] = out_lam
         et["v2f_out_ok"][o] = True
-        loc = ~et["remote"][o] & et["has_factor"][o]
-        loc &= ~self._dropped(et["key"][o], V2F, step, it, self.s.dropout_internal)
+        loc = np.flatnonzero(~et["remote"][o] & et["has_factor"][o])
         dd = o[loc]
+        kept = ~self._dropped(et["key"][dd], V2F, step, it, self.s.dropout_internal)
+        loc, dd = loc[kept], dd[kept]
         et["v2f_in_pt"][dd] = Xo[loc]
         et["v2f_in_eta"][dd] = out_eta[loc]
         et["v2f_in_lam"][dd] = out_lam[loc]

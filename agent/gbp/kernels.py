@@ -397,6 +397,40 @@ def factor_joint_kernel(J, L, Lr, w, lam, lam_j, eta_j):
 
 
 @_jit
+def energy_regulariser_kernel(L, r, prev, lam, up, down, eps, lam_max, robust, phi, Lr, E, w):
+    """Per factor: ``Lr = L r``, ``E = r^T L r``; the eq. 11 regulariser (``lam`` times
+    ``up`` if E rose by more than ``eps`` since ``prev``, else divided by ``down``; kept
+    when ``prev`` is nan; capped at ``lam_max``), updated in place; the DCS weight
+    ``w = min(1, 2 phi / (phi + E))^2`` when ``robust``, else 1. nan propagates as in the
+    numpy reference (``np.minimum``)."""
+    n, m = r.shape
+    for b in range(n):
+        for i in range(m):
+            acc = 0.0
+            for j in range(m):
+                acc += L[b, i, j] * r[b, j]
+            Lr[b, i] = acc
+        e = 0.0
+        for i in range(m):
+            e += r[b, i] * Lr[b, i]
+        E[b] = e
+        lb = lam[b]
+        p = prev[b]
+        if not math.isnan(p):
+            lb = lb * up if (e - p) > eps else lb / down
+        if lb > lam_max:
+            lb = lam_max
+        lam[b] = lb
+        if robust:
+            sc = 2.0 * phi / (phi + e)
+            if sc > 1.0:
+                sc = 1.0
+            w[b] = sc * sc
+        else:
+            w[b] = 1.0
+
+
+@_jit
 def add_blocks_kernel(lam_j, eta_j, in_lam, in_eta, offs):
     """``lam_j[:, sl_s, sl_s] += in_lam[s]``, ``eta_j[:, sl_s] += in_eta[s]`` in place."""
     k = offs.shape[0] - 1
