@@ -166,11 +166,13 @@ def test_fig4_quick(tmp_path: Path) -> None:
     assert a80 <= 1.2 * a0
     assert f["100%"] == f["no comm."]
     # the paper's ordering (GBP in fewer iterations than GS and SOR) does not hold for
-    # robot-sized blocks with exact local Gauss-Newton steps: see fig4.md and the report
-    gs_first = [reach["gs"], reach["sor"]]
+    # robot-sized blocks, re-linearised or linearised once (Choudhary et al.): see fig4.md
+    assert set(reach) == {"gbp", *fig4.BLOCK_SOLVERS}
+    gs_first = [reach[name] for name in fig4.BLOCK_SOLVERS]
     if not all(reach["gbp"] < (x if x is not None else np.inf) for x in gs_first):
         pytest.xfail(
-            f"GBP reaches LM + 10 % at {reach['gbp']}, GS {reach['gs']}, SOR {reach['sor']}"
+            f"GBP reaches LM + 10 % at {reach['gbp']}; block solvers "
+            + ", ".join(f"{k} {reach[k]}" for k in fig4.BLOCK_SOLVERS)
         )
 
 
