@@ -69,6 +69,7 @@ class MrclamConfig:
     start_sigma: tuple[float, float, float] = (0.01, 0.01, 1.0 * DEG)
     gbp: GBPSettings = field(default_factory=GBPSettings)
     backend: str = "inproc"  # inproc | zenoh
+    compensate: bool = False  # readings re-expressed at the grid time by the observer's odometry
 
     def __post_init__(self) -> None:
         if self.window < 2:
@@ -213,7 +214,13 @@ def default_dataset_path(name: str = "MRCLAM_Dataset6") -> Path:
 
 def load(cfg: MrclamConfig) -> PlanarDataset:
     """Load and synchronise the dataset (raises DatasetError naming the file and line)."""
-    return build(load_raw(cfg.dataset), dt=cfg.dt, t_start=cfg.t_start, duration=cfg.duration)
+    return build(
+        load_raw(cfg.dataset),
+        dt=cfg.dt,
+        t_start=cfg.t_start,
+        duration=cfg.duration,
+        compensate=cfg.compensate,
+    )
 
 
 def start_info(s: RobotStart) -> StartInfo:

@@ -46,10 +46,18 @@ def mark(b: bool) -> str:
 
 
 def run_rows(
-    dataset: Path, duration: float | None, seed: int, iters: int, window: int, console: Console
+    dataset: Path,
+    duration: float | None,
+    seed: int,
+    iters: int,
+    window: int,
+    console: Console,
+    compensate: bool = False,
 ) -> tuple[list[dict[str, Any]], int]:
     """The four rows; returns them and the number of steps."""
-    base = MrclamConfig(dataset=dataset, duration=duration, seed=seed, window=window)
+    base = MrclamConfig(
+        dataset=dataset, duration=duration, seed=seed, window=window, compensate=compensate
+    )
     ds = load(base)
     steps = ds.times.shape[0] - 1
     rows = []
@@ -70,6 +78,7 @@ def run_rows(
                 calib=calib,
                 calib_noise=noise,
                 gbp=GBPSettings(iters_per_step=iters),
+                compensate=compensate,
             )
             task = prog.add_task(
                 f"noise {mark(noise)}, auto-calib {mark(calib)}", total=steps * iters
@@ -166,6 +175,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--iters", type=int, default=30)
     p.add_argument("--window", type=int, default=30)
+    p.add_argument(
+        "--motion-compensation",
+        action="store_true",
+        help="re-express each reading at its grid time by the observer's odometry (default: "
+        "taken as made at the grid time)",
+    )
     a = p.parse_args(argv)
     console = Console()
     dataset = a.dataset or default_dataset_path()
@@ -177,12 +192,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     duration = 120.0 if a.quick else None
     t0 = time.perf_counter()
-    rows, steps = run_rows(dataset, duration, a.seed, a.iters, a.window, console)
+    rows, steps = run_rows(
+        dataset, duration, a.seed, a.iters, a.window, console, a.motion_compensation
+    )
     meta = {
         "command": "python -m experiments.table2 "
         + " ".join(shlex.quote(x) for x in (argv if argv is not None else sys.argv[1:])),
-        "dataset": str(dataset),
         "dataset_name": dataset.name,
+        "motion_compensation": a.motion_compensation,
         "robots": 5,
         "steps": steps,
         "dt": 1.0,

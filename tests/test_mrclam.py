@@ -236,7 +236,7 @@ def test_synthetic_build(tmp_path: Path) -> None:
     assert raw.dropped_unknown_barcodes == 2
     assert raw.robots[1].dropped_unknown_barcodes == 2
     assert raw.barcodes == {b: s for s, b in BARCODES.items()}
-    ds = build(raw, dt=1.0)
+    ds = build(raw, dt=1.0, compensate=False)
     assert ds.dropped_unknown_barcodes == 2
     np.testing.assert_allclose(ds.times, np.arange(100.0, 111.0))
     np.testing.assert_allclose(ds.landmarks[6][0], [1.0, 2.0])
@@ -255,6 +255,26 @@ def test_synthetic_build(tmp_path: Path) -> None:
     assert obs == [(1, 2, 1.40, 0.20, True), (1, 6, 2.00, -0.30, False), (3, 7, 2.5, 0.4, False)]
     assert [o.subject for o in r1.robot_observations] == [2]
     assert [o.subject for o in ds.robot(2).observations] == [1]
+
+
+def test_observations_are_compensated_to_the_grid_time(tmp_path: Path) -> None:
+    """Robot 1 turns at w = 0.3 rad/s while moving at v = 0.2 m/s; its reading of landmark 6
+    at 101.1 s goes to the grid time 101 s, re-expressed by its own 0.1 s arc; the one of
+    landmark 7 at 102.6 s to 103 s, by the inverse of the 0.4 s arc."""
+    v, w = 0.2, 0.3
+    ds = build(load_raw(_make(tmp_path / "d", v, w)), dt=1.0, compensate=True)
+    got = {o.subject: (o.range, o.bearing) for o in ds.robot(1).observations}
+    for subject, r, b, tau in ((6, 2.00, -0.30, 0.1), (7, 2.5, 0.4, -0.4)):
+        # pose of the reading's frame in the grid-time frame: the arc over tau (< 0: back)
+        d = w * tau
+        x, y = v * np.sin(d) / w, v * (1 - np.cos(d)) / w
+        p = np.array([r * np.cos(b), r * np.sin(b)])
+        q = np.array([[np.cos(d), -np.sin(d)], [np.sin(d), np.cos(d)]]) @ p + [x, y]
+        assert got[subject][0] == pytest.approx(np.hypot(*q), abs=1e-12)
+        assert got[subject][1] == pytest.approx(np.arctan2(q[1], q[0]), abs=1e-12)
+        assert abs(got[subject][1] - b) > 0.02  # a visible correction
+    raw_ds = build(load_raw(tmp_path / "d"), dt=1.0)
+    assert {o.subject: o.range for o in raw_ds.robot(1).observations}[6] == 2.0
 
 
 def test_synthetic_straight_and_zero_w(tmp_path: Path) -> None:

@@ -10,7 +10,8 @@ Two stages:
   of ``Barcodes.dat`` are dropped and counted.
 - :func:`build` synchronises the raw streams onto a common time grid ``t_k = t0 + k dt``:
   ground-truth poses at the grid times, odometry as relative SE(2) motions between
-  consecutive grid times, and range-bearing observations assigned to the nearest grid time.
+  consecutive grid times, and range-bearing observations assigned to the nearest grid time
+  (optionally re-expressed there by the observer's own odometry).
 
 Odometry is integrated *exactly*: the velocity commands ``(v, w)`` are held constant from
 one odometry sample to the next (zero-order hold) and each constant-velocity piece is a
@@ -417,10 +418,45 @@ def _integrate_odometry(odo: np.ndarray, times: np.ndarray) -> np.ndarray:
     return np.stack([c0 * DX + s0 * DY, -s0 * DX + c0 * DY, _wrap(phi[i1] - phi[i0])], axis=-1)
 
 
+def _relative_motion(odo: np.ndarray, t_from: float, t_to: float) -> np.ndarray | None:
+    """The body pose at ``t_to`` in the body frame at ``t_from`` (x, y, theta), from the
+    odometry; None where the odometry does not cover both times."""
+    a, b = min(t_from, t_to), max(t_from, t_to)
+    if a < odo[0, 0] or b > odo[-1, 0]:
+        return None
+    if b == a:
+        return np.zeros(3)
+    dx, dy, dth = _integrate_odometry(odo, np.array([a, b]))[0]
+    if t_to >= t_from:
+        return np.array([dx, dy, dth])
+    c, s = np.cos(dth), np.sin(dth)  # the inverse motion
+    return np.array([-(c * dx + s * dy), s * dx - c * dy, -dth])
+
+
+def _compensate(r: float, bearing: float, motion: np.ndarray) -> tuple[float, float]:
+    """Range and bearing of a point seen at (r, bearing) from a body frame that lies at
+    ``motion`` (x, y, theta) in the frame it is re-expressed in."""
+    px, py = r * np.cos(bearing), r * np.sin(bearing)
+    c, s = np.cos(motion[2]), np.sin(motion[2])
+    qx, qy = c * px - s * py + motion[0], s * px + c * py + motion[1]
+    return float(np.hypot(qx, qy)), float(np.arctan2(qy, qx))
+
+
 def _assign_observations(
-    meas: np.ndarray, times: np.ndarray, dt: float, self_subject: int
+    meas: np.ndarray,
+    times: np.ndarray,
+    dt: float,
+    self_subject: int,
+    odo: np.ndarray | None = None,
 ) -> list[PlanarObservation]:
-    """Nearest-grid-time assignment; per (k, subject) keep the one closest to ``times[k]``."""
+    """Nearest-grid-time assignment; per (k, subject) keep the one closest to ``times[k]``.
+
+    With ``odo`` (the observer's odometry), each kept reading is re-expressed in the
+    observer's body frame at the grid time by the observer's own motion between the two
+    times (the sensor sits at the body origin, as on MR.CLAM's robots): a robot turning at
+    0.5 rad/s would otherwise see a bearing off by up to 14 degrees half a step away. The
+    observed robot's own motion in that interval is not compensated (its heading is what
+    is being estimated)."""
     K = times.shape[0]
     if meas.shape[0] == 0 or K == 0:
         return []
@@ -436,22 +472,25 @@ def _assign_observations(
     first = np.ones(order.shape[0], dtype=bool)
     first[1:] = (ks[1:] != ks[:-1]) | (ss[1:] != ss[:-1])
     sel = order[first]
-    return [
-        PlanarObservation(
-            k=int(kk),
-            subject=int(sj),
-            range=float(r),
-            bearing=float(be),
-            is_robot=sj in ROBOT_SUBJECTS,
+    out = []
+    for kk, sj, r, be, t_obs in zip(
+        k[sel].tolist(),
+        subj[sel].tolist(),
+        meas[sel, 2].tolist(),
+        meas[sel, 3].tolist(),
+        t[sel].tolist(),
+        strict=True,
+    ):
+        if odo is not None:
+            motion = _relative_motion(odo, float(times[kk]), t_obs)
+            if motion is not None:
+                r, be = _compensate(r, be, motion)
+        out.append(
+            PlanarObservation(
+                k=int(kk), subject=int(sj), range=r, bearing=be, is_robot=sj in ROBOT_SUBJECTS
+            )
         )
-        for kk, sj, r, be in zip(
-            k[sel].tolist(),
-            subj[sel].tolist(),
-            meas[sel, 2].tolist(),
-            meas[sel, 3].tolist(),
-            strict=True,
-        )
-    ]
+    return out
 
 
 def build(
@@ -459,6 +498,7 @@ def build(
     dt: float = 1.0,
     t_start: float | None = None,
     duration: float | None = None,
+    compensate: bool = False,
 ) -> PlanarDataset:
     """Synchronise a :class:`RawDataset` onto the grid ``t_k = t0 + k dt``.
 
@@ -476,7 +516,9 @@ def build(
     (see the module docstring). Each measurement goes to the nearest grid index (within
     ``dt/2``; measurements outside the grid are left out), self-observations are left out,
     and of several observations of one subject in one grid cell the one closest to the
-    grid time is kept.
+    grid time is kept; with ``compensate`` it is re-expressed at the grid time by the
+    observer's own odometry (see :func:`_assign_observations`; on dataset 6's first 120 s
+    this changed the ATE by 1 %, so it is off by default).
 
     Raises:
         ValueError: bad ``dt``/``duration``, or a grid outside the span covered by every
@@ -509,7 +551,9 @@ def build(
             subject=r.subject,
             gt=_interp_pose(r.groundtruth, times),
             odometry=_integrate_odometry(r.odometry, times),
-            observations=_assign_observations(r.measurements, times, dt, r.subject),
+            observations=_assign_observations(
+                r.measurements, times, dt, r.subject, r.odometry if compensate else None
+            ),
         )
         for r in raw.robots.values()
     ]
