@@ -169,7 +169,6 @@ class Agent:
         self._gbp_pubs: dict[str, Any] = {}
         self._token: Any = None
         self._pending_sense: dict[int, P.Sense] = {}
-        self._last_done: tuple[int, int] = (0, -1)
         self.dead: set[int] = set()  # peers whose liveliness token vanished
         self.journal = Journal(cfg.journal_dir) if cfg.journal_dir else None
         self.prior: JournalState | None = self.journal.load(cfg.run) if self.journal else None
@@ -490,50 +489,26 @@ class Agent:
         t1 = time.perf_counter()
         st = r.iterate(t, k)
         t2 = time.perf_counter()
-        sent_msgs, sent_bytes, dropped, payload, per_peer = self._send(t, k)
+        sent = self._send(t, k)
         if self.delay_line is not None:
             # lockstep: report only once the delayed batches are out, so that "reported"
             # still means "sent" (a robot frozen right after its report loses nothing)
             self.delay_line.drain(self.cfg.batch_timeout_s)
         t3 = time.perf_counter()
-        last = k == self.iters_per_step - 1
-        est = None
-        if last:
-            est = {"T_WB": r.T_WB(), "T_BS": r.T_BS(), "t_BM": r.t_BM()}
-            if self.journal is not None:
-                self.journal.save_state(r)
-        stats = P.IterationStats(
-            energy=st.energy,
-            max_lambda=st.max_lambda,
-            n_factors=st.n_factors,
-            n_vars=sum(v.t.n for v in r.graph.vars.values()),
-            sent_msgs=sent_msgs,
-            sent_bytes=sent_bytes,
-            recv_msgs=recv,
-            dropped_msgs=dropped,
-            sent_payload_bytes=payload,
-        )
-        self.pub_state.put(
-            P.encode(P.StateReport(robot=self.id, step=t, iteration=k, stats=stats, estimates=est))
-        )
-        self._last_done = (t, k)
-        self.log.event(
-            "iteration",
-            robot=self.id,
-            step=t,
-            iteration=k,
-            energy=st.energy,
-            max_lambda=st.max_lambda,
-            active=st.n_active,
+        self._report(
+            t,
+            k,
+            st,
+            final=k == self.iters_per_step - 1,
+            sent=sent,
             recv=recv,
-            sent=sent_msgs,
-            sent_bytes=sent_bytes,
-            dropped=dropped,
-            peers=per_peer,
-            wait_ms=1e3 * (t1 - t0),
-            gbp_ms=1e3 * (t2 - t1),
-            send_ms=1e3 * (t3 - t2),
-            cpu_ms=1e3 * (time.thread_time() - c0),
+            timing={
+                "peers": sent[4],
+                "wait_ms": 1e3 * (t1 - t0),
+                "gbp_ms": 1e3 * (t2 - t1),
+                "send_ms": 1e3 * (t3 - t2),
+            },
+            cpu_start=c0,
         )
 
     def _send(self, t: int, k: int) -> tuple[int, int, int, int, dict[str, dict[str, int]]]:
@@ -579,7 +554,22 @@ class Agent:
             self._gbp_pubs[key] = pub
         pub.put(data)
 
-    def _report(self, t: int, k: int, st: Any, final: bool, sent: tuple | None = None) -> None:
+    def _report(
+        self,
+        t: int,
+        k: int,
+        st: Any,
+        final: bool,
+        sent: tuple | None = None,
+        recv: int | None = None,
+        timing: dict[str, Any] | None = None,
+        cpu_start: float | None = None,
+    ) -> None:
+        """Publish the state report of iteration ``(t, k)`` (with the estimates when
+        ``final``, after saving the journal state) and log the iteration. ``st`` None: no
+        iteration ran, only the estimates go out. ``recv``, ``timing`` and ``cpu_start``
+        (thread CPU time at the iteration's start): lockstep's extra counters and log
+        fields."""
         r = self.robot
         assert r is not None and self.id is not None
         est = {"T_WB": r.T_WB(), "T_BS": r.T_BS(), "t_BM": r.t_BM()} if final else None
@@ -593,26 +583,26 @@ class Agent:
             n_vars=sum(v.t.n for v in r.graph.vars.values()),
             sent_msgs=sm,
             sent_bytes=sb,
-            recv_msgs=0,
+            recv_msgs=recv or 0,
             dropped_msgs=dr,
             sent_payload_bytes=pl,
         )
         self.pub_state.put(
             P.encode(P.StateReport(robot=self.id, step=t, iteration=k, stats=stats, estimates=est))
         )
-        if st is not None:
-            self.log.event(
-                "iteration",
-                robot=self.id,
-                step=t,
-                iteration=k,
-                energy=st.energy,
-                max_lambda=st.max_lambda,
-                active=st.n_active,
-                sent=sm,
-                sent_bytes=sb,
-                dropped=dr,
-            )
+        if st is None:
+            return
+        fields: dict[str, Any] = {
+            "energy": st.energy,
+            "max_lambda": st.max_lambda,
+            "active": st.n_active,
+        }
+        if recv is not None:
+            fields["recv"] = recv
+        fields.update(sent=sm, sent_bytes=sb, dropped=dr, **(timing or {}))
+        if cpu_start is not None:
+            fields["cpu_ms"] = 1e3 * (time.thread_time() - cpu_start)
+        self.log.event("iteration", robot=self.id, step=t, iteration=k, **fields)
 
     def close(self, reason: str) -> None:
         try:

@@ -13,6 +13,7 @@ import argparse
 import dataclasses
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from rich.console import Console
@@ -117,6 +118,18 @@ def progress_bar(console: Console) -> Progress:
     )
 
 
+def named_tasks(prog: Progress) -> Callable[[str, int, int], None]:
+    """A ``progress(what, done, total)`` callback: one bar per ``what``, added on first use."""
+    tasks: dict[str, int] = {}
+
+    def progress(what: str, done: int, total: int) -> None:
+        if what not in tasks:
+            tasks[what] = prog.add_task(what, total=total)
+        prog.update(tasks[what], completed=done)
+
+    return progress
+
+
 def cmd_sim(a: argparse.Namespace) -> int:
     console = Console()
     cfg = config_from_args(a, a.solver)
@@ -162,13 +175,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     faults = load_faults(a, cfg)
     out = a.out or default_out("run")
     with progress_bar(console) as prog:
-        tasks: dict[str, int] = {}
-
-        def progress(what: str, done: int, total: int) -> None:
-            if what not in tasks:
-                tasks[what] = prog.add_task(what, total=total)
-            prog.update(tasks[what], completed=done)
-
+        progress = named_tasks(prog)
         res = run_emulator(cfg, out, progress=progress, faults=faults)
     path = write_results(out, res)
     print_report(res, console)
@@ -303,13 +310,7 @@ def cmd_mrclam(a: argparse.Namespace) -> int:
         f"calib noise {'on' if cfg.calib_noise else 'off'}, backend {cfg.backend}"
     )
     with progress_bar(console) as prog:
-        tasks: dict[str, int] = {}
-
-        def progress(what: str, done: int, total: int) -> None:
-            if what not in tasks:
-                tasks[what] = prog.add_task(what, total=total)
-            prog.update(tasks[what], completed=done)
-
+        progress = named_tasks(prog)
         res = run_mrclam(cfg, out, ds, progress)
     paths = write_outputs(out, res, ds)
     print_report(res, console)

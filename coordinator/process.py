@@ -119,15 +119,25 @@ class Coordinator:
         self.rejoins: list[dict[str, Any]] = []
 
     # ------------------------------------------------------------------ callbacks
-    def _on_join(self, query: zenoh.Query) -> None:
+    def _query_message(self, query: zenoh.Query, cls: type, what: str) -> Any | None:
+        """The query's payload as a ``cls`` message; None (logged as bad input, counted) if
+        it is not one."""
         try:
             payload = query.payload
-            req = P.decode(bytes(payload.to_bytes()) if payload is not None else b"")
-            if not isinstance(req, P.JoinRequest):
-                raise P.ProtocolError(f"join: expected join_request, got {req.kind}")
+            msg = P.decode(bytes(payload.to_bytes()) if payload is not None else b"")
+            if not isinstance(msg, cls):
+                raise P.ProtocolError(
+                    f"{what}: expected {cls.model_fields['kind'].default}, got {msg.kind}"
+                )
         except P.ProtocolError as e:
             self.bad_inputs += 1
             self.log.event("bad_input", key=str(query.key_expr), reason=str(e))
+            return None
+        return msg
+
+    def _on_join(self, query: zenoh.Query) -> None:
+        req = self._query_message(query, P.JoinRequest, "join")
+        if req is None:
             return
         with self._lock:
             rid = self._assign(req)
@@ -173,14 +183,8 @@ class Coordinator:
 
     def _on_fault(self, query: zenoh.Query) -> None:
         """A fault by hand (``swarm fault``): validated here, applied at a step boundary."""
-        try:
-            payload = query.payload
-            req = P.decode(bytes(payload.to_bytes()) if payload is not None else b"")
-            if not isinstance(req, P.FaultRequest):
-                raise P.ProtocolError(f"fault: expected fault_request, got {req.kind}")
-        except P.ProtocolError as e:
-            self.bad_inputs += 1
-            self.log.event("bad_input", key=str(query.key_expr), reason=str(e))
+        req = self._query_message(query, P.FaultRequest, "fault")
+        if req is None:
             return
         try:
             f = self.faults.add(dict(req.spec), self.step, self.steps)

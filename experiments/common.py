@@ -75,6 +75,24 @@ def parser(name: str, doc: str | None, backend: bool = True) -> argparse.Argumen
     return p
 
 
+def parse(
+    p: argparse.ArgumentParser,
+    argv: Sequence[str] | None,
+    quick: dict[str, Any],
+    full: dict[str, Any],
+) -> argparse.Namespace:
+    """Parse ``argv``, fill every option left unset from the preset (``quick`` with
+    ``--quick``, else ``full``), and send quick runs to ``DEFAULT_OUT / "quick"`` unless
+    ``--out`` is given."""
+    args = p.parse_args(argv)
+    for k, v in (quick if args.quick else full).items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    if args.out is None and args.quick:
+        args.out = DEFAULT_OUT / "quick"
+    return args
+
+
 def out_dir(args: argparse.Namespace) -> Path:
     return Path(args.out) if args.out is not None else DEFAULT_OUT
 

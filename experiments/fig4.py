@@ -341,13 +341,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--iters-right", type=int, default=None)
     p.add_argument("--omega", type=float, default=SOR_OMEGA, help="SOR relaxation factor")
     p.add_argument("--losses", type=lambda s: [float(x) for x in s.split(",")], default=LOSSES)
-    args = p.parse_args(argv)
-    preset = QUICK if args.quick else FULL
-    for k, v in preset.items():
-        if getattr(args, k) is None:
-            setattr(args, k, v)
-    if args.out is None and args.quick:
-        args.out = C.DEFAULT_OUT / "quick"
+    args = C.parse(p, argv, QUICK, FULL)
     out = C.out_dir(args)
     cmd = C.command_line(NAME, argv)
     t0 = C.start()

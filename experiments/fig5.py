@@ -218,13 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--iters", type=int, default=None, help="GBP iterations per step")
     p.add_argument("--outliers", type=_floats, default=None, help="fractions, e.g. 0,0.2,0.4")
     p.add_argument("--radii", type=_floats, default=None, help="metres, e.g. 0,4,8,inf")
-    args = p.parse_args(argv)
-    preset = QUICK if args.quick else FULL
-    for k, v in preset.items():
-        if getattr(args, k) is None:
-            setattr(args, k, v)
-    if args.out is None and args.quick:
-        args.out = C.DEFAULT_OUT / "quick"
+    args = C.parse(p, argv, QUICK, FULL)
     out = C.out_dir(args)
     cmd = C.command_line(NAME, argv)
     t0 = C.start()

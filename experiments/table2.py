@@ -15,6 +15,7 @@ calibration noise (0.05 m, 10 deg) per robot from the seed. Writes ``table2.md``
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shlex
 import subprocess
@@ -70,15 +71,8 @@ def run_rows(
     ) as prog:
         overall = prog.add_task("Table II rows", total=len(ROWS))
         for noise, calib in ROWS:
-            cfg = MrclamConfig(
-                dataset=dataset,
-                duration=duration,
-                seed=seed,
-                window=window,
-                calib=calib,
-                calib_noise=noise,
-                gbp=GBPSettings(iters_per_step=iters),
-                compensate=compensate,
+            cfg = dataclasses.replace(
+                base, calib=calib, calib_noise=noise, gbp=GBPSettings(iters_per_step=iters)
             )
             task = prog.add_task(
                 f"noise {mark(noise)}, auto-calib {mark(calib)}", total=steps * iters
