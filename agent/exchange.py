@@ -109,12 +109,37 @@ def _concat(blocks: list[Block]) -> Block:
 
 
 def incoming(graph: FactorGraph, blocks: Iterable[Rows]) -> int:
-    """Store received blocks, in order; returns how many messages matched an edge side of
-    this graph."""
-    n = 0
+    """Store received blocks; returns how many messages matched an edge side of this graph.
+
+    The blocks of one variable space are stacked and stored in one call. Where several
+    carry the same (edge, direction), e.g. two iterations of one sender released together,
+    the last one in ``blocks`` order is the one stored, as if they were stored in turn."""
+    by_space: dict[str, list[Rows]] = {}
     for b in blocks:
         space = space_of_point(b.point.shape[1:])
-        if space is None or space not in SPACES:
+        if space is not None and space in SPACES and space in graph.edges:
+            by_space.setdefault(space, []).append(b)
+    n = 0
+    for space, bs in by_space.items():
+        if len(bs) == 1:
+            b = bs[0]
+            n += graph.receive_many(space, b.direction, b.edge, b.point, b.eta, b.lam)
             continue
-        n += graph.receive_many(space, b.direction, b.edge, b.point, b.eta, b.lam)
+        edge = np.concatenate([b.edge for b in bs])
+        direction = np.concatenate([b.direction for b in bs])
+        rows = _last_of_each(edge, direction)
+        cols = [np.concatenate([getattr(b, c) for b in bs]) for c in ("point", "eta", "lam")]
+        if rows is not None:
+            edge, direction = edge[rows], direction[rows]
+            cols = [c[rows] for c in cols]
+        n += graph.receive_many(space, direction, edge, *cols)
     return n
+
+
+def _last_of_each(edge: np.ndarray, direction: np.ndarray) -> np.ndarray | None:
+    """Rows (in order) that keep only the last occurrence of every (edge, direction) pair,
+    or None when the pairs are already distinct."""
+    o = np.lexsort((np.arange(len(edge)), direction, edge))  # the position breaks ties
+    e, d = edge[o], direction[o]
+    last = np.r_[(e[1:] != e[:-1]) | (d[1:] != d[:-1]), True]
+    return None if last.all() else np.sort(o[last])

@@ -147,6 +147,22 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def private_memory_mb() -> float | None:
+    """Memory only this process holds now (``Private_Clean + Private_Dirty`` of
+    ``/proc/self/smaps_rollup``): a forked agent's resident set also counts the pages it
+    still shares with its parent; None where the file does not exist."""
+    try:
+        with open("/proc/self/smaps_rollup", encoding="ascii") as f:
+            kb = sum(
+                float(line.split()[1])
+                for line in f
+                if line.startswith(("Private_Clean:", "Private_Dirty:"))
+            )
+        return kb / 1024.0
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 class Stopped(Exception):
     pass
 
@@ -617,6 +633,7 @@ class Agent:
                     reason=reason,
                     bad_inputs=self.bad_inputs,
                     max_rss_mb=rss_mb,
+                    private_mb=private_memory_mb(),
                     cpu_s=round(sum(os.times()[:2]), 3),
                     traffic={str(p): vars(c) for p, c in sorted(self.counts.items())},
                 )

@@ -11,8 +11,14 @@ import time
 
 import numpy as np
 
+_done = False
 
-def main() -> None:
+
+def main(quiet: bool = False) -> None:
+    """Run every kernel once (a no-op in a process that already did, e.g. a forked agent)."""
+    global _done
+    if _done:
+        return
     t0 = time.perf_counter()
     from agent.gbp import gaussian as g
     from agent.gbp import kernels
@@ -61,7 +67,10 @@ def main() -> None:
                 spd(m), rng.normal(size=(n, m)), np.zeros(n), np.ones(n), GBPSettings(), robust
             )
     kernels.uniform(0, np.arange(3, dtype=np.int64), 1, 2, 3)
-    print(f"gbp-swarm: kernels ready ({time.perf_counter() - t0:.1f} s)")
+    kernels.uniform_edges(0, np.arange(3, dtype=np.int64), 1, 2, 3)
+    _done = True
+    if not quiet:
+        print(f"gbp-swarm: kernels ready ({time.perf_counter() - t0:.1f} s)")
 
 
 if __name__ == "__main__":

@@ -2,6 +2,10 @@
 on one configuration, measured in one run. Prints a markdown table.
 
     python -m bench.emulator_vs_sim --robots 64 --steps 50
+
+The in-process run is timed before and after the emulator (``--no-bracket``: before only)
+and the ratio is taken against the mean of the two: on a shared machine the CPU's speed
+drifts over a quarter of an hour, and the two in-process times show by how much.
 """
 
 from __future__ import annotations
@@ -28,6 +32,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--iters", type=int, default=30)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument(
+        "--bracket",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="time the in-process run again after the emulator",
+    )
     a = p.parse_args(argv)
     cfg = RunConfig(
         world=WorldConfig(robots=a.robots, steps=a.steps, seed=a.seed),
@@ -42,6 +52,14 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.perf_counter()
     emu = run_emulator(cfg, out)
     t_emu = time.perf_counter() - t0
+    t_sims = [t_sim]
+    if a.bracket:
+        t0 = time.perf_counter()
+        again = run_gbp(cfg)
+        t_sims.append(time.perf_counter() - t0)
+        for x, y in zip(sim["_estimates"], again["_estimates"], strict=True):
+            assert np.array_equal(x, y), "the in-process run is not deterministic"
+    t_ref = float(np.mean(t_sims))
     z = np.load(out / "estimates.npz")
     diff = max(
         float(np.max(np.abs(np.stack([z[f"{k}_{r}"] for r in range(a.robots)]) - ref)))
@@ -53,16 +71,23 @@ def main(argv: list[str] | None = None) -> None:
         (
             "command",
             f"python -m bench.emulator_vs_sim --robots {a.robots} --steps {a.steps}"
-            f" --iters {a.iters} --seed {a.seed}",
+            f" --iters {a.iters} --seed {a.seed}" + ("" if a.bracket else " --no-bracket"),
         ),
-        ("swarm sim wall [s]", f"{t_sim:.1f}"),
+        (
+            "swarm sim wall [s]" + (" (before / after)" if a.bracket else ""),
+            " / ".join(f"{t:.1f}" for t in t_sims),
+        ),
         ("swarm run wall [s] (incl. start-up)", f"{t_emu:.1f}"),
         ("  of which joining [s]", f"{emu['join_s']:.1f}"),
-        ("run / sim", f"{t_emu / t_sim:.2f}"),
+        ("run / sim" + (" (mean of the two)" if a.bracket else ""), f"{t_emu / t_ref:.2f}"),
         ("max |estimate difference|", f"{diff:.1e}"),
         (
             "peak RSS per agent [MB] (median / max)",
             f"{mem.get('median', float('nan')):.0f} / {mem.get('max', float('nan')):.0f}",
+        ),
+        (
+            "memory only the agent holds at its end [MB] (median)",
+            f"{mem.get('private_median', float('nan')):.0f}",
         ),
         ("peak RSS of the in-process run [MB]", f"{rss_sim:.0f}"),
         ("GBP messages per robot per iteration", f"{tr['messages_per_robot_per_iter']:.2f}"),

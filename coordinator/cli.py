@@ -176,7 +176,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     out = a.out or default_out("run")
     with progress_bar(console) as prog:
         progress = named_tasks(prog)
-        res = run_emulator(cfg, out, progress=progress, faults=faults)
+        res = run_emulator(cfg, out, progress=progress, faults=faults, spawn=a.spawn)
     path = write_results(out, res)
     print_report(res, console)
     if res.get("left"):
@@ -338,6 +338,13 @@ def main(argv: list[str] | None = None) -> int:
     pr.add_argument("--mode", choices=["lockstep", "async"], default="lockstep")
     pr.add_argument("--rate", type=float, default=20.0, help="async: iterations per second")
     pr.add_argument("--faults", type=Path, default=None, help="a YAML fault schedule")
+    pr.add_argument(
+        "--spawn",
+        choices=["fork", "exec"],
+        default=None,
+        help="how agents start: forked from one warmed parent (default on Linux) or each "
+        "as a new swarm-agent command",
+    )
     pr.set_defaults(func=cmd_run)
     pm = sub.add_parser("mrclam", help="real data: UTIAS MR.CLAM, sliding-window GBP")
     pm.add_argument("--dataset", type=Path, required=True, help="an MRCLAM_DatasetN folder")

@@ -3,6 +3,9 @@
 This process opens a Zenoh session in router mode on a free loopback port (multicast
 scouting off) and plays the coordinator on it; N ``swarm-agent`` processes connect to it
 as clients. Every child is terminated on the way out: normal end, Ctrl-C or failure.
+On Linux the agents are forked from one warmed fork server (:mod:`agent.forkserver`)
+rather than each started as a new interpreter (``spawn="exec"``, the ``swarm-agent``
+command); the agents and their behaviour are the same either way.
 
 With a fault schedule the coordinator can pause (SIGSTOP), kill (SIGKILL) and restart
 agents (a new process on the same journal, which rejoins under its old id), see
@@ -56,17 +59,53 @@ def agent_command(
     return cmd
 
 
-def spawn_agent(
-    i: int, run: str, endpoint: str, log_dir: Path, journal_root: Path | None = None
-) -> subprocess.Popen:
-    """Agent process slot ``i`` (its stderr appends to ``agent-proc-<i>.stderr``)."""
+SPAWN_METHODS = ("fork", "exec")
+
+
+def spawn_method(spawn: str | None) -> str:
+    """``spawn`` checked; None: ``fork`` (from the warmed fork server) where that is safe,
+    else ``exec``."""
+    if spawn is None:
+        from agent import forkserver
+
+        return "fork" if forkserver.available() else "exec"
+    if spawn not in SPAWN_METHODS:
+        raise ValueError(f"spawn: must be one of {', '.join(SPAWN_METHODS)}, got {spawn!r}")
+    return spawn
+
+
+def agent_env() -> dict[str, str]:
+    """An agent's environment: this one without ``SWARM_*`` settings (the command line
+    says everything), BLAS limited to one thread."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}
-    env |= {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    return env | {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def spawn_agent(
+    i: int,
+    run: str,
+    endpoint: str,
+    log_dir: Path,
+    journal_root: Path | None = None,
+    spawn: str = "exec",
+) -> Any:
+    """Agent process slot ``i`` (its stderr appends to ``agent-proc-<i>.stderr``).
+    ``spawn``: ``exec`` runs the ``swarm-agent`` command (a :class:`subprocess.Popen`),
+    ``fork`` forks it from the warmed fork server (:class:`agent.forkserver.ForkedAgent`,
+    the same arguments and environment)."""
+    spawn = spawn_method(spawn)
+    env = agent_env()
     log_dir.mkdir(parents=True, exist_ok=True)
     journal = journal_root / f"slot-{i:03d}" if journal_root is not None else None
-    with open(log_dir / f"agent-proc-{i:03d}.stderr", "ab") as err:
+    cmd = agent_command(run, endpoint, log_dir, journal)
+    stderr_path = log_dir / f"agent-proc-{i:03d}.stderr"
+    if spawn == "fork":
+        from agent.forkserver import ForkedAgent
+
+        return ForkedAgent(cmd[3:], stderr_path, env)
+    with open(stderr_path, "ab") as err:
         return subprocess.Popen(
-            agent_command(run, endpoint, log_dir, journal),
+            cmd,
             env=env,
             stdout=subprocess.DEVNULL,
             stderr=err,
@@ -75,12 +114,17 @@ def spawn_agent(
 
 
 def spawn_agents(
-    n: int, run: str, endpoint: str, log_dir: Path, journal_root: Path | None = None
-) -> list[subprocess.Popen]:
-    return [spawn_agent(i, run, endpoint, log_dir, journal_root) for i in range(n)]
+    n: int,
+    run: str,
+    endpoint: str,
+    log_dir: Path,
+    journal_root: Path | None = None,
+    spawn: str = "exec",
+) -> list[Any]:
+    return [spawn_agent(i, run, endpoint, log_dir, journal_root, spawn) for i in range(n)]
 
 
-def stop_all(procs: list[subprocess.Popen], grace_s: float = 5.0) -> None:
+def stop_all(procs: list[Any], grace_s: float = 5.0) -> None:
     for p in procs:
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
@@ -94,19 +138,25 @@ def stop_all(procs: list[subprocess.Popen], grace_s: float = 5.0) -> None:
 
 
 def agent_peak_memory(log_dir: Path) -> dict[str, float]:
-    """Median and largest peak resident memory of the agents, from their bye events."""
+    """Median and largest peak resident memory of the agents (``VmHWM``), and the median of
+    the memory each held alone at its end (``private_median``), from their bye events."""
     import json
     import statistics
 
-    peaks = []
+    peaks, private = [], []
     for path in sorted(log_dir.glob("agent-*.jsonl")):
         for line in path.read_text().splitlines():
             rec = json.loads(line)
             if rec.get("kind") == "bye" and "max_rss_mb" in rec:
                 peaks.append(float(rec["max_rss_mb"]))
+                if rec.get("private_mb") is not None:
+                    private.append(float(rec["private_mb"]))
     if not peaks:
         return {}
-    return {"median": statistics.median(peaks), "max": max(peaks), "agents": len(peaks)}
+    out = {"median": statistics.median(peaks), "max": max(peaks), "agents": len(peaks)}
+    if private:
+        out["private_median"] = statistics.median(private)
+    return out
 
 
 def run_emulator(
@@ -114,10 +164,11 @@ def run_emulator(
     out_dir: Path,
     run: str | None = None,
     progress: Callable[[str, int, int], None] | None = None,
-    on_started: Callable[[list[subprocess.Popen]], None] | None = None,
+    on_started: Callable[[list[Any]], None] | None = None,
     scenario: Any = None,
     faults: list[Any] | None = None,
     journal: bool | None = None,
+    spawn: str | None = None,
 ) -> dict[str, Any]:
     """Run coordinator + N agent processes; returns the results (schema of ``swarm sim``).
 
@@ -127,29 +178,31 @@ def run_emulator(
     ``on_started(procs)`` is called once the agents are started; ``procs`` is the live
     list (a restarted agent replaces its slot's entry). ``journal``: give each agent a
     journal in ``out_dir/journal`` (default: when the schedule kills or restarts robots;
-    without one a restarted agent rebuilds from the resent sensing alone)."""
+    without one a restarted agent rebuilds from the resent sensing alone). ``spawn``: how
+    agents start (:func:`spawn_agent`; default :func:`spawn_method`'s)."""
     from coordinator.faults import FaultInjector, ProcessBackend
 
+    spawn = spawn_method(spawn)
     out_dir.mkdir(parents=True, exist_ok=True)
     run = run or f"r{os.getpid()}"
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     zenoh.init_log_from_env_or("error")
     session = zenoh.open(zenoh_config("router", (), (endpoint,)))
-    procs: list[subprocess.Popen] = []
+    procs: list[Any] = []
     if journal is None:
         journal = any(f.kind in ("kill", "restart") for f in faults or [])
     journal_root = out_dir / "journal" if journal else None
     n = scenario.n if scenario is not None else cfg.world.robots
     backend = ProcessBackend(
-        procs, lambda i: spawn_agent(i, run, endpoint, out_dir / "logs", journal_root)
+        procs, lambda i: spawn_agent(i, run, endpoint, out_dir / "logs", journal_root, spawn)
     )
     injector = FaultInjector(list(faults or []), n, backend)
     coord = Coordinator(
         cfg, session, run, out_dir, progress=progress, scenario=scenario, faults=injector
     )
     try:
-        procs.extend(spawn_agents(coord.n, run, endpoint, out_dir / "logs", journal_root))
+        procs.extend(spawn_agents(coord.n, run, endpoint, out_dir / "logs", journal_root, spawn))
         coord.pids = {i: p.pid for i, p in enumerate(procs)}
         if on_started is not None:
             on_started(procs)

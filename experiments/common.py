@@ -348,6 +348,22 @@ def lm_run(
     return _count(res), path
 
 
+def prefetch(calls: Sequence[tuple[Callable[..., Any], tuple, dict]], jobs: int, bar: Bar) -> None:
+    """Run the cached runs ``calls`` (``(lm_run or gbp_run, args, kwargs)``, no bar) in
+    ``jobs`` worker processes, so that the caller's own pass then reads every result from
+    the cache. Each worker is a fresh interpreter (``spawn``: this process may have a
+    progress thread running); an error in any run is raised here."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
+        bar.start(f"{len(calls)} runs on {jobs} worker processes")
+        futures = [ex.submit(fn, *args, **kw) for fn, args, kw in calls]
+        for i, f in enumerate(as_completed(futures), 1):
+            f.result()
+            bar.iteration(i, len(calls))
+
+
 def cached_json(path: Path, config: dict[str, Any], fn: Callable[[], dict[str, Any]]) -> dict:
     """Any other cached computation: ``fn()`` returns a JSON-able dict, stored with
     ``config`` in ``path/results.json`` and reused while ``config`` is unchanged."""

@@ -9,12 +9,15 @@ and t_BM, mean +- std (sample) over seeds, with the paper's numbers in brackets.
     python -m experiments.table1                 # N = 16, 32, 64, 128; 10 seeds
     python -m experiments.table1 --robots 16,32 --seeds 3
     python -m experiments.table1 --quick         # N = 8, 16; 10 iterations per step; 2 seeds
+    python -m experiments.table1 --robots 64 --add   # add (or redo) N = 64 in OUT's table
 
 Every run is cached under OUT/runs/ (one results.json each): an interrupted run resumes.
 """
 
 from __future__ import annotations
 
+import json
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -68,6 +71,18 @@ def run(args: Any, bar: C.Bar | None = None) -> dict[str, Any]:
     out = C.out_dir(args)
     runs = out / "runs"
     per: dict[str, Any] = {}
+    if getattr(args, "jobs", 1) > 1 and bar is not None:
+        calls = []
+        for n in args.robots:
+            for s in range(args.seeds):
+                base = C.make_config(n, args.steps, s, args.iters, robust=False)
+                nocal = C.make_config(n, args.steps, s, args.iters, calib=False, robust=False)
+                calls += [
+                    (C.lm_run, (base, runs), {}),
+                    (C.gbp_run, (base, runs), {"backend": args.backend}),
+                    (C.gbp_run, (nocal, runs), {"backend": args.backend}),
+                ]
+        C.prefetch(calls, args.jobs, bar)
     for n in args.robots:
         seeds: dict[str, list[dict]] = {m: [] for m in METHODS}
         wall: dict[str, list[float]] = {m: [] for m in METHODS if m != "initial"}
@@ -156,6 +171,20 @@ def checks(per: dict[str, Any], robots: Sequence[int]) -> list[C.Check]:
     return out
 
 
+def provenance_md(per: dict[str, Any]) -> str:
+    """Which command made which rows (only when more than one did)."""
+    by: dict[tuple[str, str], list[str]] = {}
+    for n, row in per.items():
+        pb = row.get("produced_by") or {}
+        by.setdefault((pb.get("command", "?"), pb.get("created", "?")), []).append(n)
+    if len(by) < 2:
+        return ""
+    lines = ["", "Rows by invocation (`--add` keeps the rows of earlier ones):", ""]
+    for (cmd, created), ns in by.items():
+        lines.append(f"- N = {', '.join(ns)}: `{cmd}` ({created})")
+    return "\n".join(lines) + "\n"
+
+
 def table_md(per: dict[str, Any], robots: Sequence[int]) -> str:
     head = ["N", "", *[f"{TITLES[m]} {u}" for m in METHODS for u in ("[m]", "[deg]")]]
     rows = []
@@ -211,6 +240,37 @@ def plot(per: dict[str, Any], robots: Sequence[int], path) -> None:  # noqa: ANN
     plt.close(fig)
 
 
+SETTINGS = ("seeds", "steps", "iters", "backend")
+
+
+def kept_rows(args: Any, out) -> tuple[dict[str, Any], dict[str, Any]]:  # noqa: ANN001
+    """With ``--add``: the rows of the table already in ``out`` for the N this invocation
+    does not run, each with where it came from, and that table's settings. Raises
+    SystemExit naming the setting when the two invocations differ."""
+    path = out / f"{NAME}.json"
+    if not path.exists():
+        return {}, {}
+    prev = json.loads(path.read_text())
+    data = prev["data"]
+    for k in SETTINGS:
+        if data.get(k) != getattr(args, k):
+            raise SystemExit(
+                f"--add: {path} has {k}={data.get(k)!r}, this invocation {k}="
+                f"{getattr(args, k)!r}; rows of different settings do not make one table"
+            )
+    origin = {
+        "command": prev["command"],
+        "git": prev["git"].get("commit"),
+        "created": prev["created"],
+    }
+    rows = {}
+    for n, row in data["results"].items():
+        if int(n) not in args.robots:
+            rows[n] = dict(row)
+            rows[n].setdefault("produced_by", origin)
+    return rows, origin
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = C.parser(NAME, __doc__)
     p.add_argument(
@@ -221,12 +281,39 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--steps", type=int, default=None, help="motions T (default 50)")
     p.add_argument("--iters", type=int, default=None, help="GBP iterations per step (default 30)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="runs at once, each in its own process (default 1; wall times per run are "
+        "then those of runs sharing the machine)",
+    )
+    p.add_argument(
+        "--add",
+        action="store_true",
+        help="keep the rows of the table already in OUT for other N (same seeds, T, "
+        "iterations and backend) and add or replace the N of this invocation",
+    )
     args = C.parse(p, argv, QUICK, FULL)
+    if args.jobs < 1:
+        p.error(f"--jobs: must be >= 1, got {args.jobs}")
     out = C.out_dir(args)
     cmd = C.command_line(NAME, argv)
+    kept, _ = kept_rows(args, out) if args.add else ({}, {})
     t0 = C.start()
     with C.Bar(len(args.robots) * args.seeds * 3, "Table I runs") as bar:
         per = run(args, bar)
+    git = C.git_state()
+    for row in per.values():
+        row["produced_by"] = {
+            "command": cmd,
+            "git": git.get("commit"),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }
+    per |= kept
+    robots = sorted(int(n) for n in per)
+    per = {str(n): per[str(n)] for n in robots}
+    args.robots = robots
     chk = checks(per, args.robots)
     plot(per, args.robots, out / f"{NAME}.png")
     body = (
@@ -246,6 +333,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             ],
         )
         + f"\n\n![T_WB, T_BS, t_BM ATE against N]({NAME}.png)\n"
+        + provenance_md(per)
     )
     data = {
         "robots": args.robots,

@@ -11,6 +11,7 @@ paths agree on valid and on mutated messages.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -65,11 +66,17 @@ def _block(fields: Any) -> GbpBlock | None:
             return None
     else:
         return None
-    if not ((direction == 0) | (direction == 1)).all():
+    if (direction >> 1).any():  # a code other than 0 or 1 (negative ones included)
         return None
-    if not (np.isfinite(point).all() and np.isfinite(eta).all() and np.isfinite(lam).all()):
+    # a nan or inf anywhere makes the sum non-finite; so can an overflow of finite
+    # entries, hence the element-wise check before giving up
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = float(point.sum()) + float(eta.sum()) + float(lam.sum())
+    if not math.isfinite(total) and not (
+        np.isfinite(point).all() and np.isfinite(eta).all() and np.isfinite(lam).all()
+    ):
         return None
-    if _asymmetric_row(lam) is not None:
+    if not (lam == lam.transpose(0, 2, 1)).all() and _asymmetric_row(lam) is not None:
         return None
     return _bare(
         GbpBlock, {"edge": edge, "direction": direction, "point": point, "eta": eta, "lam": lam}

@@ -41,14 +41,22 @@ def emulator_estimates(out: Path, n: int) -> tuple[np.ndarray, ...]:
 
 
 @pytest.mark.parametrize(
-    "dropout,loss,comm_range",
-    [(0.0, 0.0, None), (0.3, 0.0, None), (0.0, 0.5, None), (0.3, 0.5, 12.0)],
-    ids=["plain", "dropout30", "loss50", "dropout30-loss50-range12"],
+    "dropout,loss,comm_range,spawn",
+    [
+        (0.0, 0.0, None, "fork"),
+        (0.3, 0.0, None, "fork"),
+        (0.0, 0.5, None, "fork"),
+        (0.3, 0.5, 12.0, "fork"),
+        (0.3, 0.5, 12.0, "exec"),
+    ],
+    ids=["plain", "dropout30", "loss50", "dropout30-loss50-range12", "exec-agents"],
 )
-def test_emulator_equals_in_process(tmp_path, dropout, loss, comm_range):
+def test_emulator_equals_in_process(tmp_path, dropout, loss, comm_range, spawn):
+    """Forked agents (the default) and agents started as ``swarm-agent`` commands both
+    reproduce the in-process run."""
     cfg = config(dropout=dropout, loss=loss, comm_range=comm_range)
     ref = run_gbp(cfg)
-    res = run_emulator(cfg, tmp_path)
+    res = run_emulator(cfg, tmp_path, spawn=spawn)
     est = emulator_estimates(tmp_path, cfg.world.robots)
     for a, b in zip(ref["_estimates"], est, strict=True):
         assert a.shape == b.shape

@@ -70,6 +70,34 @@ def test_batch_schedule() -> None:
         np.testing.assert_array_equal(x, y)
 
 
+def test_table1_add_keeps_other_rows(tmp_path, capsys) -> None:
+    """``--add`` puts a new N beside the rows already in OUT, each row saying which command
+    made it, and refuses rows of other settings; ``--jobs 2`` runs them in two worker
+    processes with the same numbers as one at a time."""
+    from experiments import table1
+
+    tiny = ["--seeds", "1", "--steps", "2", "--iters", "2", "--out", str(tmp_path)]
+    assert table1.main(["--robots", "4", *tiny]) == 0
+    first = _load(tmp_path, "table1")
+    assert table1.main(["--robots", "5", "--add", "--jobs", "2", *tiny]) == 0
+    d = _load(tmp_path, "table1")
+    assert d["data"]["robots"] == [4, 5]
+    rows = d["data"]["results"]
+    assert rows["4"]["aggregate"] == first["data"]["results"]["4"]["aggregate"]
+    assert rows["4"]["produced_by"]["command"] == first["command"]
+    assert rows["5"]["produced_by"]["command"] == d["command"] != first["command"]
+    md = (tmp_path / "table1.md").read_text()
+    assert "Rows by invocation" in md and "N = 4:" in md and "N = 5:" in md
+    falls = _checks(d)["T_WB ATE falls as N grows (every method)"]["detail"]
+    assert falls.split(";")[0].count(">") == 1  # the check spans both rows (N = 4, 5)
+    with pytest.raises(SystemExit, match="has steps=2, this invocation steps=3"):
+        table1.main(["--robots", "6", "--add", *tiny[:2], "--steps", "3", *tiny[4:]])
+    assert _load(tmp_path, "table1")["data"]["robots"] == [4, 5]  # nothing lost
+    alone = tmp_path / "alone"
+    assert table1.main(["--robots", "5", *tiny[:-1], str(alone)]) == 0
+    assert _load(alone, "table1")["data"]["results"]["5"]["aggregate"] == rows["5"]["aggregate"]
+
+
 def test_block_gauss_seidel_reaches_lm() -> None:
     """Block GS on the whole graph converges to LM's optimum (N=4, T=3: same metrics to
     0.1 %); SOR with omega = 1.5 as well."""

@@ -397,6 +397,10 @@ def test_uniform_bitwise() -> None:
     for parts in cases:
         a, b = kernels.uniform(*parts), keys.uniform(*parts)
         assert a.shape == b.shape and np.array_equal(a, b)
+    for seed, direction, step, it in ((7, 1, 3, 29), (-3, 0, 0, 0), (2**40, 1, 10**6, 5)):
+        for e in (ek, ek[::3], ek[:0]):
+            a = kernels.uniform_edges(seed, e, direction, step, it)
+            assert np.array_equal(a, keys.uniform(seed, e, direction, step, it))
 
 
 # ------------------------------------------------------------------------------ determinism

@@ -285,7 +285,7 @@ class FactorGraph:
     ) -> np.ndarray:
         if p <= 0.0:
             return np.zeros(len(ekeys), bool)
-        return kernels.uniform(self.s.seed, ekeys, direction, step, it) < p
+        return kernels.uniform_edges(self.s.seed, ekeys, direction, step, it) < p
 
     def _factor_phase(self, blk: FactorBlock, step: int, it: int, st: IterStats) -> None:
         ft, t, s = blk.ftype, blk.t, self.s
@@ -320,10 +320,14 @@ class FactorGraph:
         # joint w J^T L J + lam I, -w J^T L r plus the incoming messages; then, per slot,
         # joint minus its own incoming message, Schur onto the slot (one kernel each)
         offs = blk.offs
-        in_lam = [es.t["v2f_in_lam"][e] for es, e in zip(stores, eidx, strict=True)]
-        in_eta = [es.t["v2f_in_eta"][e] for es, e in zip(stores, eidx, strict=True)]
-        lam_j, eta_j = factor_joint(J, L, Lr, w, lam, in_lam, in_eta, offs)
-        msgs = factor_messages(lam_j, eta_j, in_lam, in_eta, offs)
+        if len(stores) == 1:  # a unary factor's message is its own potential
+            lam_j, eta_j = factor_joint(J, L, Lr, w, lam)
+            msgs = [(eta_j, lam_j)]
+        else:
+            in_lam = [es.t["v2f_in_lam"][e] for es, e in zip(stores, eidx, strict=True)]
+            in_eta = [es.t["v2f_in_eta"][e] for es, e in zip(stores, eidx, strict=True)]
+            lam_j, eta_j = factor_joint(J, L, Lr, w, lam, in_lam, in_eta, offs)
+            msgs = factor_messages(lam_j, eta_j, in_lam, in_eta, offs)
         for k, es in enumerate(stores):
             e = eidx[k]
             eta_m, lam_m = msgs[k]

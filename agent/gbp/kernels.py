@@ -1035,3 +1035,18 @@ def uniform(*parts) -> np.ndarray:
     out = np.empty(n)
     uniform_kernel(rows, scal, which, out)
     return out.reshape(shape)
+
+
+_EDGE_WHICH = np.array([-1, 0, -1, -1, -1], np.int64)
+
+
+def uniform_edges(seed: int, ekeys: np.ndarray, direction: int, step: int, it: int) -> np.ndarray:
+    """``uniform(seed, ekeys, direction, step, it)`` for a 1-D int64 key vector: the
+    dropout draw of every edge, without the general entry point's broadcasting."""
+    if not -(2**63) <= seed < 2**63:
+        return uniform(seed, ekeys, direction, step, it)
+    rows = np.ascontiguousarray(ekeys, dtype=np.int64).view(np.uint64).reshape(1, -1)
+    scal = np.array([seed, 0, direction, step, it], dtype=np.int64).view(np.uint64)
+    out = np.empty(rows.shape[1])
+    uniform_kernel(rows, scal, _EDGE_WHICH, out)
+    return out
