@@ -127,3 +127,58 @@ def test_memory_figures_of_a_process() -> None:
 
     private, peak = private_memory_mb(), peak_rss_mb()
     assert private is not None and 0.0 < private <= peak
+
+
+def _children() -> dict[int, list[int]]:
+    kids: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            kids.setdefault(ppid, []).append(int(d))
+    return kids
+
+
+def descendants(pid: int) -> set[int]:
+    kids, out, todo = _children(), set(), [pid]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            if c not in out:
+                out.add(c)
+                todo.append(c)
+    return out
+
+
+@pytest.mark.parametrize("spawn", ["fork", "exec"])
+def test_ctrl_c_stops_every_process_of_swarm_run(tmp_path, spawn):
+    """SIGINT to ``swarm run`` (a terminal's Ctrl-C reaches its process group) ends the
+    coordinator, the fork server and every agent."""
+    import sys
+
+    cmd = [sys.executable, "-m", "coordinator.cli", "run", "--robots", "4", "--steps", "200"]
+    cmd += ["--iters", "30", "--spawn", spawn, "--out", str(tmp_path)]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+    )
+    try:
+        deadline = time.monotonic() + 120
+        logs = tmp_path / "logs"
+        while time.monotonic() < deadline and len(list(logs.glob("agent-*.jsonl"))) < 4:
+            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+            time.sleep(0.2)
+        time.sleep(1.0)  # iterating
+        family = descendants(proc.pid)
+        assert len(family) >= 4  # the agents (and the fork server)
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(timeout=60)
+        deadline = time.monotonic() + 30
+        while any(alive(p) for p in family) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [p for p in family if alive(p)]
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
