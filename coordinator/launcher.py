@@ -113,17 +113,6 @@ def spawn_agent(
         )
 
 
-def spawn_agents(
-    n: int,
-    run: str,
-    endpoint: str,
-    log_dir: Path,
-    journal_root: Path | None = None,
-    spawn: str = "exec",
-) -> list[Any]:
-    return [spawn_agent(i, run, endpoint, log_dir, journal_root, spawn) for i in range(n)]
-
-
 def stop_all(procs: list[Any], grace_s: float = 5.0) -> None:
     for p in procs:
         if p.poll() is None:
@@ -202,7 +191,10 @@ def run_emulator(
         cfg, session, run, out_dir, progress=progress, scenario=scenario, faults=injector
     )
     try:
-        procs.extend(spawn_agents(coord.n, run, endpoint, out_dir / "logs", journal_root, spawn))
+        procs.extend(
+            spawn_agent(i, run, endpoint, out_dir / "logs", journal_root, spawn)
+            for i in range(coord.n)
+        )
         coord.pids = {i: p.pid for i, p in enumerate(procs)}
         if on_started is not None:
             on_started(procs)
