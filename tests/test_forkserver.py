@@ -161,7 +161,13 @@ def test_ctrl_c_stops_every_process_of_swarm_run(tmp_path, spawn):
     cmd = [sys.executable, "-m", "coordinator.cli", "run", "--robots", "4", "--steps", "200"]
     cmd += ["--iters", "30", "--spawn", spawn, "--out", str(tmp_path)]
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+        cmd,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+        # a shell without job control starts background jobs with SIGINT ignored, and a
+        # Python started so never raises KeyboardInterrupt: give it the terminal's default
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         deadline = time.monotonic() + 120
