@@ -40,6 +40,10 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+#: Environment that keeps numpy's BLAS to one thread (set before numpy loads): one agent per
+#: process, many processes per core.
+ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
 
 def available() -> bool:
     """Forking a process that has numpy loaded is safe on Linux (not on macOS)."""
@@ -285,10 +289,6 @@ class ForkedAgent:
         self._server = server()
         self.args = list(argv)
         self.pid = self._server.fork(self.args, stderr_path, env)
-
-    @property
-    def returncode(self) -> int | None:
-        return self._server.exit_code(self.pid)
 
     def poll(self) -> int | None:
         return self._server.exit_code(self.pid)

@@ -4,8 +4,9 @@ runs and loads the cached kernels, once for all the agents forked from it."""
 
 import os
 
-for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_name] = "1"
+from agent.forkserver import ONE_BLAS_THREAD
+
+os.environ.update(ONE_BLAS_THREAD)
 
 import agent.node  # noqa: E402, F401
 import agent.robot_planar  # noqa: E402, F401

@@ -77,8 +77,10 @@ def spawn_method(spawn: str | None) -> str:
 def agent_env() -> dict[str, str]:
     """An agent's environment: this one without ``SWARM_*`` settings (the command line
     says everything), BLAS limited to one thread."""
+    from agent.forkserver import ONE_BLAS_THREAD
+
     env = {k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}
-    return env | {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    return env | ONE_BLAS_THREAD
 
 
 def spawn_agent(

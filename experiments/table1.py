@@ -66,38 +66,44 @@ def paper(n: int, var: str, field: str, method: str) -> float | None:
     return None if row is None else row[METHODS.index(method)]
 
 
+RUN_LABELS = {"lm": "LM", "gbp_calib": "GBP calib", "gbp_nocalib": "GBP no calib"}
+
+
+def seed_runs(args: Any, n: int, s: int, runs) -> list[tuple[str, Any, tuple, dict]]:  # noqa: ANN001
+    """The three cached runs of one (N, seed): ``(method, lm_run or gbp_run, args, kwargs)``."""
+    base = C.make_config(n, args.steps, s, args.iters, robust=False)
+    nocal = C.make_config(n, args.steps, s, args.iters, calib=False, robust=False)
+    gbp = {"backend": args.backend}
+    return [
+        ("lm", C.lm_run, (base, runs), {}),
+        ("gbp_calib", C.gbp_run, (base, runs), gbp),
+        ("gbp_nocalib", C.gbp_run, (nocal, runs), gbp),
+    ]
+
+
 def run(args: Any, bar: C.Bar | None = None) -> dict[str, Any]:
     """Every run of the table; returns per-N, per-method aggregates and per-seed finals."""
     out = C.out_dir(args)
     runs = out / "runs"
     per: dict[str, Any] = {}
-    if getattr(args, "jobs", 1) > 1 and bar is not None:
-        calls = []
-        for n in args.robots:
-            for s in range(args.seeds):
-                base = C.make_config(n, args.steps, s, args.iters, robust=False)
-                nocal = C.make_config(n, args.steps, s, args.iters, calib=False, robust=False)
-                calls += [
-                    (C.lm_run, (base, runs), {}),
-                    (C.gbp_run, (base, runs), {"backend": args.backend}),
-                    (C.gbp_run, (nocal, runs), {"backend": args.backend}),
-                ]
+    if args.jobs > 1 and bar is not None:
+        calls = [
+            (fn, a, kw)
+            for n in args.robots
+            for s in range(args.seeds)
+            for _, fn, a, kw in seed_runs(args, n, s, runs)
+        ]
         C.prefetch(calls, args.jobs, bar)
     for n in args.robots:
         seeds: dict[str, list[dict]] = {m: [] for m in METHODS}
         wall: dict[str, list[float]] = {m: [] for m in METHODS if m != "initial"}
         for s in range(args.seeds):
-            base = C.make_config(n, args.steps, s, args.iters, robust=False)
-            lm, _ = C.lm_run(base, runs, bar, label=f"N={n} seed {s}: LM")
-            g1, _ = C.gbp_run(
-                base, runs, bar, backend=args.backend, label=f"N={n} seed {s}: GBP calib"
-            )
-            nocal = C.make_config(n, args.steps, s, args.iters, calib=False, robust=False)
-            g0, _ = C.gbp_run(
-                nocal, runs, bar, backend=args.backend, label=f"N={n} seed {s}: GBP no calib"
-            )
-            seeds["initial"].append(g1["initial"])
-            for m, r in (("lm", lm), ("gbp_calib", g1), ("gbp_nocalib", g0)):
+            res = {
+                m: fn(*a, bar, label=f"N={n} seed {s}: {RUN_LABELS[m]}", **kw)[0]
+                for m, fn, a, kw in seed_runs(args, n, s, runs)
+            }
+            seeds["initial"].append(res["gbp_calib"]["initial"])
+            for m, r in res.items():
                 seeds[m].append(r["final"])
                 wall[m].append(r["wall_s"])
         agg = {m: C.aggregate(v) for m, v in seeds.items()}
@@ -243,13 +249,13 @@ def plot(per: dict[str, Any], robots: Sequence[int], path) -> None:  # noqa: ANN
 SETTINGS = ("seeds", "steps", "iters", "backend")
 
 
-def kept_rows(args: Any, out) -> tuple[dict[str, Any], dict[str, Any]]:  # noqa: ANN001
+def kept_rows(args: Any, out) -> dict[str, Any]:  # noqa: ANN001
     """With ``--add``: the rows of the table already in ``out`` for the N this invocation
-    does not run, each with where it came from, and that table's settings. Raises
-    SystemExit naming the setting when the two invocations differ."""
+    does not run, each with where it came from. Raises SystemExit naming the setting when
+    the two invocations differ."""
     path = out / f"{NAME}.json"
     if not path.exists():
-        return {}, {}
+        return {}
     prev = json.loads(path.read_text())
     data = prev["data"]
     for k in SETTINGS:
@@ -268,7 +274,7 @@ def kept_rows(args: Any, out) -> tuple[dict[str, Any], dict[str, Any]]:  # noqa:
         if int(n) not in args.robots:
             rows[n] = dict(row)
             rows[n].setdefault("produced_by", origin)
-    return rows, origin
+    return rows
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -299,7 +305,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(f"--jobs: must be >= 1, got {args.jobs}")
     out = C.out_dir(args)
     cmd = C.command_line(NAME, argv)
-    kept, _ = kept_rows(args, out) if args.add else ({}, {})
+    kept = kept_rows(args, out) if args.add else {}
     t0 = C.start()
     with C.Bar(len(args.robots) * args.seeds * 3, "Table I runs") as bar:
         per = run(args, bar)
