@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -274,6 +275,7 @@ def cmd_mrclam(a: argparse.Namespace) -> int:
         ("--duration", a.duration, a.duration is None or a.duration > 0.0),
         ("--iters", a.iters, a.iters >= 1),
         ("--dropout", a.dropout, 0.0 <= a.dropout <= 1.0),
+        ("--range-sigma-per-m", a.range_sigma_per_m, 0.0 <= a.range_sigma_per_m < math.inf),
     ]
     for name, value, ok in checks:
         if not ok:
@@ -296,6 +298,7 @@ def cmd_mrclam(a: argparse.Namespace) -> int:
         seed=a.seed,
         gbp=gbp,
         backend=a.backend,
+        range_sigma_per_m=a.range_sigma_per_m,
     )
     try:
         ds = load(cfg)
@@ -363,6 +366,13 @@ def main(argv: list[str] | None = None) -> int:
     pm.add_argument("--dropout", type=float, default=0.3, help="internal and external")
     pm.add_argument("--robust", action=argparse.BooleanOptionalAction, default=True)
     pm.add_argument("--backend", choices=["inproc", "zenoh"], default="inproc")
+    pm.add_argument(
+        "--range-sigma-per-m",
+        type=float,
+        default=0.0,
+        help="range sigma grows with range: max(0.08 m, this * range); 0 (default): the "
+        "paper's constant 0.08 m. Dataset 6's readings against its ground truth: 0.045",
+    )
     pm.add_argument("--out", type=Path, default=None)
     pm.set_defaults(func=cmd_mrclam)
     pc = sub.add_parser("coordinator", help="the coordinator process (for compose)")

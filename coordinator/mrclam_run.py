@@ -64,6 +64,7 @@ class MrclamConfig:
     seed: int = 0
     odom_sigma: tuple[float, float, float] = (0.05, 0.01, 5.0 * DEG)
     rb_sigma: tuple[float, float] = (0.08, 2.0 * DEG)
+    range_sigma_per_m: float = 0.0  # > 0: range sigma max(rb_sigma[0], this * range)
     calib_noise_sigma: tuple[float, float, float] = (0.05, 0.05, 10.0 * DEG)
     marker_sigma: tuple[float, float] = (0.05, 0.05)
     start_sigma: tuple[float, float, float] = (0.01, 0.01, 1.0 * DEG)
@@ -74,6 +75,10 @@ class MrclamConfig:
     def __post_init__(self) -> None:
         if self.window < 2:
             raise ValueError(f"--window: must be >= 2, got {self.window}")
+        if not (np.isfinite(self.range_sigma_per_m) and self.range_sigma_per_m >= 0):
+            raise ValueError(
+                f"--range-sigma-per-m: must be finite and >= 0, got {self.range_sigma_per_m!r}"
+            )
         if self.backend not in ("inproc", "zenoh"):
             raise ValueError(f"--backend: must be inproc or zenoh, got {self.backend!r}")
 
@@ -123,6 +128,11 @@ class MrclamScenario:
         ]
         # per step: per robot (robot observations, landmark observations)
         s_rb = np.asarray(cfg.rb_sigma, float)
+
+        def sigma(r: float) -> np.ndarray:
+            """Range-bearing sigma of a reading at range ``r`` (see ``range_sigma_per_m``)."""
+            return np.array([max(s_rb[0], cfg.range_sigma_per_m * r), s_rb[1]])
+
         self._obs: list[list[list[Observation]]] = [
             [[] for _ in range(self.n)] for _ in range(self.steps + 1)
         ]
@@ -141,14 +151,14 @@ class MrclamScenario:
                     if o.subject not in rid:
                         self.unknown_subjects += 1
                         continue
-                    self._obs[o.k][i].append(Observation(rid[o.subject], z, s_rb.copy()))
+                    self._obs[o.k][i].append(Observation(rid[o.subject], z, sigma(o.range)))
                 else:
                     if o.subject not in ds.landmarks:
                         self.unknown_subjects += 1
                         continue
                     xy = ds.landmarks[o.subject][0]
                     self._lms[o.k][i].append(
-                        LandmarkObservation(o.subject, xy.copy(), z, s_rb.copy())
+                        LandmarkObservation(o.subject, xy.copy(), z, sigma(o.range))
                     )
         self.odom_sigma = np.asarray(cfg.odom_sigma, float)
         self._Z = np.stack([xytheta_to_se2(r.odometry) for r in ds.robots])  # (N, K-1, 3, 3)

@@ -4,8 +4,9 @@ Left: N = 16 robots, 10 motions, robust kernel off: RMSE of T_WB, T_BS, t_BM aft
 iteration of GBP (all robots in parallel, the paper's 30 % message dropout), block
 Gauss-Seidel and block SOR (one iteration = one ordered sweep over the robots, each robot a
 damped Gauss-Newton step on its own variables, see :mod:`coordinator.baselines.gauss_seidel`),
-the same two with Choudhary et al.'s single linearisation (GS-lin, SOR-lin), with GTSAM
-Levenberg-Marquardt's final error as a horizontal line.
+the same two with Choudhary et al.'s single linearisation (GS-lin, SOR-lin) and with one block
+per variable instead of per robot (GS-var, SOR-var), with GTSAM Levenberg-Marquardt's final
+error as a horizontal line.
 
 Right: N = 16, 50 motions, robust kernel on (paper defaults), a share of the inter-robot GBP
 messages dropped by the channel in every iteration (``ChannelConfig.loss``: 0 ... 100 %),
@@ -49,20 +50,41 @@ QUICK = {
     "iters_right": 100,
 }
 PANELS = (("T_WB", "ate_m"), ("T_BS", "ate_m"), ("t_BM", "ate_m"))
-LABELS = {"gbp": "GBP", "gs": "GS", "sor": "SOR", "gs_lin": "GS-lin", "sor_lin": "SOR-lin"}
-BLOCK_SOLVERS = {  # name: (over-relaxed, re-linearised at every block update)
-    "gs": (False, True),
-    "sor": (True, True),
-    "gs_lin": (False, False),
-    "sor_lin": (True, False),
+LABELS = {
+    "gbp": "GBP",
+    "gs": "GS",
+    "sor": "SOR",
+    "gs_lin": "GS-lin",
+    "sor_lin": "SOR-lin",
+    "gs_var": "GS-var",
+    "sor_var": "SOR-var",
+}
+BLOCK_SOLVERS = {  # name: (over-relaxed, re-linearised at every block update, blocks)
+    "gs": (False, True, "robot"),
+    "sor": (True, True, "robot"),
+    "gs_lin": (False, False, "robot"),
+    "sor_lin": (True, False, "robot"),
+    "gs_var": (False, False, "variable"),
+    "sor_var": (True, False, "variable"),
 }
 """``gs``/``sor``: a damped Gauss-Newton step per robot block at the current estimates.
 ``*_lin``: Choudhary et al.'s scheme, the whole graph linearised once at the initial guess and
-the linear system swept block by block (it converges to one Gauss-Newton step)."""
+the linear system swept block by block (it converges to one Gauss-Newton step). ``*_var``: the
+same linear system, one block per variable (Bertsekas and Tsitsiklis' block Gauss-Seidel at
+the factor graph's granularity), robot after robot."""
+ROBOT_BLOCKS = [k for k, v in BLOCK_SOLVERS.items() if v[2] == "robot"]
+VARIABLE_BLOCKS = [k for k, v in BLOCK_SOLVERS.items() if v[2] == "variable"]
 
 
 def gs_run(  # noqa: ANN001
-    cfg, omega: float, sweeps: int, runs, bar: C.Bar, label: str, relinearise: bool = True
+    cfg,
+    omega: float,
+    sweeps: int,
+    runs,
+    bar: C.Bar,
+    label: str,
+    relinearise: bool = True,
+    blocks: str = "robot",
 ) -> dict[str, Any]:
     s = GSSettings(
         omega=omega,
@@ -70,8 +92,10 @@ def gs_run(  # noqa: ANN001
         robust=cfg.gbp.robust,
         calib_sigma=cfg.gbp.calib_sigma,
         relinearise=relinearise,
+        blocks=blocks,
     )
     kind = ("gs" if omega == 1.0 else "sor") + ("" if relinearise else "lin")
+    kind += "" if blocks == "robot" else blocks
     key = f"{kind}{omega:g}_" + C.run_key(cfg, "block") + f"_sw{sweeps}"
     want = {"world": asdict(cfg.world), "settings": asdict(s), "sweeps": sweeps}
     want = _jsonable(want)
@@ -118,9 +142,10 @@ def run_left(args: Any, bar: C.Bar) -> dict[str, Any]:
         )
         gbp.append(g["per_iteration"])
         walls["gbp"].append(g["wall_s"])
-        for nm, (sor, relin) in BLOCK_SOLVERS.items():
+        for nm, (sor, relin, blocks) in BLOCK_SOLVERS.items():
             om = args.omega if sor else GS_OMEGA
-            r = gs_run(cfg, om, K, runs, bar, f"left seed {s}: {nm} omega={om:g}", relin)
+            lab = f"left seed {s}: {nm} omega={om:g}"
+            r = gs_run(cfg, om, K, runs, bar, lab, relin, blocks)
             block[nm].append(r["history"])
             walls[nm].append(r["wall_s"])
         lmr, _ = C.lm_run(cfg, runs, bar, label=f"left seed {s}: LM")
@@ -195,16 +220,20 @@ def checks(left: dict[str, Any], right: dict[str, Any]) -> list[C.Check]:
     def it(x: int | None) -> float:
         return float("inf") if x is None else float(x)
 
-    others = [name for name in BLOCK_SOLVERS if name in r]
-    out.append(
-        C.Check(
-            "GBP reaches LM's final T_WB ATE + 10 % in fewer iterations than GS and SOR",
-            all(it(r["gbp"]) < it(r[name]) for name in others),
-            f"level {left['reach_level_m']:.4f} m; first iteration: "
-            + ", ".join(f"{LABELS[name]} {r[name]}" for name in ["gbp", *others])
-            + " (None: not within the run)",
+    for kind, names in (("variable", VARIABLE_BLOCKS), ("robot", ROBOT_BLOCKS)):
+        others = [name for name in names if name in r]
+        if not others:
+            continue
+        out.append(
+            C.Check(
+                "GBP reaches LM's final T_WB ATE + 10 % in fewer iterations than GS and SOR"
+                f" ({kind} blocks: " + ", ".join(LABELS[name] for name in others) + ")",
+                all(it(r["gbp"]) < it(r[name]) for name in others),
+                f"level {left['reach_level_m']:.4f} m; first iteration: "
+                + ", ".join(f"{LABELS[name]} {r[name]}" for name in ["gbp", *others])
+                + " (None: not within the run)",
+            )
         )
-    )
     f = right["final"]
     if "0%" in f and "80%" in f:
         a0, a80 = f["0%"]["T_WB"]["ate_m"]["mean"], f["80%"]["T_WB"]["ate_m"]["mean"]
@@ -266,12 +295,14 @@ def _rounds(left: dict[str, Any]) -> str:
     """The same in sequential communication rounds: a GBP iteration is one parallel round,
     a GS/SOR sweep is N robot updates, each waiting for its predecessor."""
     r, n = left["reach"], left["robots"]
-    if any(x is None for x in r.values()):
-        return ""
+
+    def rounds(k: str, x: int | None) -> str:
+        return "not reached" if x is None else str(x if k == "gbp" else x * n)
+
     return (
         " In sequential communication rounds (a GBP iteration is one parallel round, a sweep "
         f"N = {n} rounds, robot after robot): "
-        + ", ".join(f"{LABELS[k]} {x if k == 'gbp' else x * n}" for k, x in r.items())
+        + ", ".join(f"{LABELS[k]} {rounds(k, x)}" for k, x in r.items())
         + "."
     )
 
@@ -310,7 +341,11 @@ def body_md(left: dict[str, Any], right: dict[str, Any], args: Any) -> str:
         "GS, SOR: a damped Gauss-Newton step per robot block at the current estimates (the"
         " non-linear generalisation). GS-lin, SOR-lin: Choudhary et al.'s scheme, the whole"
         " graph linearised once at the initial guess and the linear system swept robot by"
-        " robot.",
+        " robot. GS-var, SOR-var: the same linear system with one block per variable (a pose"
+        " or a point), each robot in turn updating its own variables one by one: the stiff"
+        " calibration factors between T_WB, T_WS and t_WM (sigma = calib_sigma) couple"
+        " neighbouring blocks so strongly that these sweeps creep (see"
+        " tests/test_experiments.py), while robot blocks solve those couplings exactly.",
         "",
         "Mean wall time per run [s]: "
         + ", ".join(f"{k} {v[0]:.1f}" for k, v in left["wall_s"].items()),

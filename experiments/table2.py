@@ -54,10 +54,16 @@ def run_rows(
     window: int,
     console: Console,
     compensate: bool = False,
+    range_sigma_per_m: float = 0.0,
 ) -> tuple[list[dict[str, Any]], int]:
     """The four rows; returns them and the number of steps."""
     base = MrclamConfig(
-        dataset=dataset, duration=duration, seed=seed, window=window, compensate=compensate
+        dataset=dataset,
+        duration=duration,
+        seed=seed,
+        window=window,
+        compensate=compensate,
+        range_sigma_per_m=range_sigma_per_m,
     )
     ds = load(base)
     steps = ds.times.shape[0] - 1
@@ -112,6 +118,8 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         f"step, seed {meta['seed']}, in process. Estimates of each pose taken when it leaves "
         "the window. Paper: datasets 1-4 (not available here), for reference.",
         "",
+        noise_model_md(meta.get("range_sigma_per_m", 0.0)),
+        "",
         "| Noise | Auto calib. | paper 1 | paper 2 | paper 3 | paper 4 | paper avg. "
         "| **ours ATE [m]** | ours ARE [deg] | T_BS offset given -> estimated "
         "(RMSE over robots) | wall [s] |",
@@ -157,6 +165,27 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def noise_model_md(per_m: float) -> str:
+    if per_m == 0.0:
+        return (
+            "Range-bearing sigma: the paper's constant (0.08 m, 2 deg). Against the Vicon "
+            "ground truth at the grid times, dataset 6's range errors grow with the range "
+            "(standard deviation about 0.045 m per metre from 1 to 8 m); "
+            "`--range-sigma-per-m 0.045` models that."
+        )
+    return (
+        f"Range-bearing sigma: range max(0.08 m, {per_m:g} x range), bearing 2 deg (the paper's "
+        "constant 0.08 m replaced by a range-proportional one; 0.045 m per metre is the "
+        "standard deviation of dataset 6's range errors against the Vicon ground truth at the "
+        "grid times, 1 to 8 m)."
+    )
+
+
+def output_stem(per_m: float) -> str:
+    """``table2`` at the paper's noise model, ``table2-range<k>`` with a range-proportional one."""
+    return "table2" if per_m == 0.0 else f"table2-range{per_m:g}"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m experiments.table2", description=__doc__.splitlines()[0]
@@ -175,7 +204,16 @@ def main(argv: list[str] | None = None) -> int:
         help="re-express each reading at its grid time by the observer's odometry (default: "
         "taken as made at the grid time)",
     )
+    p.add_argument(
+        "--range-sigma-per-m",
+        type=float,
+        default=0.0,
+        help="range sigma max(0.08 m, this * range); 0 (default): the paper's constant. "
+        "Writes table2-range<value>.md/.json instead of table2.md/.json",
+    )
     a = p.parse_args(argv)
+    if not (0.0 <= a.range_sigma_per_m < float("inf")):
+        p.error(f"--range-sigma-per-m: invalid value {a.range_sigma_per_m!r} (>= 0)")
     console = Console()
     dataset = a.dataset or default_dataset_path()
     if not (dataset / "Barcodes.dat").exists():
@@ -187,13 +225,21 @@ def main(argv: list[str] | None = None) -> int:
     duration = 120.0 if a.quick else None
     t0 = time.perf_counter()
     rows, steps = run_rows(
-        dataset, duration, a.seed, a.iters, a.window, console, a.motion_compensation
+        dataset,
+        duration,
+        a.seed,
+        a.iters,
+        a.window,
+        console,
+        a.motion_compensation,
+        a.range_sigma_per_m,
     )
     meta = {
         "command": "python -m experiments.table2 "
         + " ".join(shlex.quote(x) for x in (argv if argv is not None else sys.argv[1:])),
         "dataset_name": dataset.name,
         "motion_compensation": a.motion_compensation,
+        "range_sigma_per_m": a.range_sigma_per_m,
         "robots": 5,
         "steps": steps,
         "dt": 1.0,
@@ -206,11 +252,12 @@ def main(argv: list[str] | None = None) -> int:
     meta["git"] = git_state()
     out = a.out if a.out is not None else (RESULTS / "quick" if a.quick else RESULTS)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table2.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    stem = output_stem(a.range_sigma_per_m)
+    (out / f"{stem}.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     md = markdown(rows, meta)
-    (out / "table2.md").write_text(md)
+    (out / f"{stem}.md").write_text(md)
     console.print(md)
-    console.print(f"wrote {out / 'table2.md'} and {out / 'table2.json'}")
+    console.print(f"wrote {out / f'{stem}.md'} and {out / f'{stem}.json'}")
     return 0
 
 

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.sparse import vstack as sp_vstack
 
 from agent.gbp.settings import GBPSettings
 from coordinator.baselines.gauss_seidel import GSSettings, solve_block
@@ -118,7 +117,10 @@ def test_block_gauss_seidel_reaches_lm() -> None:
 
 def test_linear_block_gauss_seidel_converges_to_the_gauss_newton_step() -> None:
     """Choudhary et al.'s scheme: the sweeps solve the once-linearised system; after enough
-    of them the step equals the direct sparse solve of H d = -g (GS and SOR alike)."""
+    of them the step equals the direct sparse solve of H d = -g (GS and SOR, robot blocks).
+    With one block per variable every sweep lowers the quadratic q(d) = d^T H d / 2 + g^T d
+    (GS and SOR with 0 < omega < 2 on a positive-definite H), but slowly: the stiff
+    calibration factors make that system ill-conditioned (about 1e5 sweeps to 1e-5 here)."""
     import scipy.sparse.linalg as spla
 
     from coordinator.baselines.gauss_seidel import BlockProblem, LinearBlockSolver
@@ -128,13 +130,65 @@ def test_linear_block_gauss_seidel_converges_to_the_gauss_newton_step() -> None:
     for omega in (1.0, 1.5):
         prob = BlockProblem(world, sensing)
         solver = LinearBlockSolver(prob, GSSettings(omega=omega, relinearise=False))
-        H = sp_vstack(solver.rows).tocsc()
-        d_star = spla.spsolve(H, -solver.g)
+        d_star = spla.spsolve(solver.H.tocsc(), -solver.g)
         for _ in range(200):
             solver.sweep()
-        assert np.max(np.abs(solver.d - d_star)) <= 1e-9 * np.max(np.abs(d_star)), omega
+        err = np.max(np.abs(solver.d - d_star)) / np.max(np.abs(d_star))
+        assert err <= 1e-9, (omega, err)
         # the estimate is X0 (+) d: poses moved by the step, in the solver's problem
         assert not np.allclose(prob.P, solver.P0)
+    for omega in (1.0, 1.5):
+        s = GSSettings(omega=omega, relinearise=False, blocks="variable")
+        solver = LinearBlockSolver(BlockProblem(world, sensing), s)
+        H, g = solver.H, solver.g
+        q = [0.0]
+        for _ in range(50):
+            solver.sweep()
+            q.append(0.5 * solver.d @ (H @ solver.d) + g @ solver.d)
+        assert all(b < a for a, b in zip(q, q[1:], strict=False)), omega
+        q_star = -0.5 * g @ spla.spsolve(H.tocsc(), g)
+        assert q[-1] > q_star  # not there yet after 50 sweeps
+
+
+def test_linear_block_sweep_is_the_block_by_block_update() -> None:
+    """One closed-form sweep, (D + omega L) d' = -omega g + ((1 - omega) D - omega U) d, equals
+    updating the blocks one after the other, each from the latest values of the others."""
+    from coordinator.baselines.gauss_seidel import BlockProblem, LinearBlockSolver
+
+    world = World(WorldConfig(robots=3, steps=2, seed=2))
+    sensing = [world.advance() for _ in range(2)]
+    for blocks in ("robot", "variable"):
+        for omega in (1.0, 1.5):
+            solver = LinearBlockSolver(
+                BlockProblem(world, sensing),
+                GSSettings(omega=omega, relinearise=False, blocks=blocks),
+            )
+            H, g = solver.H.toarray(), solver.g
+            d = np.random.default_rng(0).normal(size=len(g))
+            solver.d = d.copy()
+            solver.sweep()
+            ref = d.copy()
+            for b in range(solver.n_blocks):
+                ix = np.flatnonzero(solver.block_of == b)
+                gs = np.linalg.solve(
+                    H[np.ix_(ix, ix)], -g[ix] - H[ix] @ ref + H[np.ix_(ix, ix)] @ ref[ix]
+                )
+                ref[ix] = (1 - omega) * ref[ix] + omega * gs
+            assert np.allclose(solver.d, ref, rtol=1e-10, atol=1e-12), (blocks, omega)
+            n_var = sum(
+                len(p) + len(q)
+                for p, q in zip(solver.prob.own_poses, solver.prob.own_points, strict=True)
+            )
+            assert solver.n_blocks == (3 if blocks == "robot" else n_var)
+
+
+def test_gs_settings_refuse_bad_values() -> None:
+    with pytest.raises(ValueError, match="omega"):
+        GSSettings(omega=2.0)
+    with pytest.raises(ValueError, match="blocks.*'rows'"):
+        GSSettings(blocks="rows", relinearise=False)
+    with pytest.raises(ValueError, match="relinearise=False"):
+        GSSettings(blocks="variable")
 
 
 # ----------------------------------------------------------------------------- quick variants
@@ -193,14 +247,18 @@ def test_fig4_quick(tmp_path: Path) -> None:
     a0, a80 = f["0%"]["T_WB"]["ate_m"]["mean"], f["80%"]["T_WB"]["ate_m"]["mean"]
     assert a80 <= 1.2 * a0
     assert f["100%"] == f["no comm."]
-    # the paper's ordering (GBP in fewer iterations than GS and SOR) does not hold for
-    # robot-sized blocks, re-linearised or linearised once (Choudhary et al.): see fig4.md
     assert set(reach) == {"gbp", *fig4.BLOCK_SOLVERS}
-    gs_first = [reach[name] for name in fig4.BLOCK_SOLVERS]
-    if not all(reach["gbp"] < (x if x is not None else np.inf) for x in gs_first):
+
+    def first(name: str) -> float:
+        return np.inf if reach[name] is None else reach[name]
+
+    # the paper's ordering holds against one block per variable ...
+    assert all(first("gbp") < first(name) for name in fig4.VARIABLE_BLOCKS), reach
+    # ... and not against robot-sized blocks, re-linearised or linearised once: see fig4.md
+    if not all(first("gbp") < first(name) for name in fig4.ROBOT_BLOCKS):
         pytest.xfail(
-            f"GBP reaches LM + 10 % at {reach['gbp']}; block solvers "
-            + ", ".join(f"{k} {reach[k]}" for k in fig4.BLOCK_SOLVERS)
+            f"GBP reaches LM + 10 % at {reach['gbp']}; robot-block solvers "
+            + ", ".join(f"{k} {reach[k]}" for k in fig4.ROBOT_BLOCKS)
         )
 
 

@@ -73,6 +73,32 @@ def test_scenario_on_synthetic_data(tmp_path: Path) -> None:
     assert init.shape == (2, 11, 3, 3)
 
 
+def test_range_sigma_grows_with_range(tmp_path: Path) -> None:
+    """``range_sigma_per_m``: each reading's range sigma is max(rb_sigma[0], k * range); the
+    bearing sigma is unchanged; 0 keeps the constant."""
+    folder = _make(tmp_path / "d")
+    for k in (0.0, 0.1):
+        cfg = MrclamConfig(dataset=folder, range_sigma_per_m=k)
+        sc = MrclamScenario(load(cfg), cfg)
+        seen = 0
+        for _ in range(sc.steps):
+            for s in sc.advance():
+                for o in [*s.observations, *s.landmarks]:
+                    want = max(0.08, k * o.z[0])
+                    np.testing.assert_allclose(o.sigma, [want, np.radians(2.0)])
+                    seen += want > 0.08
+        assert (seen > 0) == (k > 0)  # the synthetic readings reach past 0.8 m
+
+
+def test_range_sigma_per_m_is_checked(tmp_path: Path, capsys) -> None:
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="range-sigma-per-m"):
+            MrclamConfig(dataset=tmp_path, range_sigma_per_m=bad)
+    folder = _make(tmp_path / "d")
+    assert cli.main(["mrclam", "--dataset", str(folder), "--range-sigma-per-m", "-1"]) == 2
+    assert "--range-sigma-per-m: invalid value -1.0" in capsys.readouterr().err
+
+
 def test_window_must_be_at_least_two(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="window"):
         MrclamConfig(dataset=tmp_path, window=1)
@@ -250,8 +276,9 @@ def test_full_dataset_runs(full_noisy: dict[str, dict]) -> None:
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=False,
-    reason="not reproduced on dataset 6: ATE 0.2224 m with auto-calibration against 0.2185 m "
-    "without; robot 4's extrinsic goes to -17 deg (see experiments/results/table2.md)",
+    reason="not reproduced on dataset 6 with the paper's constant range sigma: ATE 0.2224 m with "
+    "auto-calibration against 0.2185 m without; robot 4's extrinsic goes to -17 deg (see "
+    "experiments/results/table2.md); with the range-proportional sigma it holds (next test)",
 )
 def test_full_dataset_autocalibration_lowers_the_ate(full_noisy: dict[str, dict]) -> None:
     """The paper's Table II claim: with calibration noise, auto-calibration lowers the ATE
@@ -261,3 +288,31 @@ def test_full_dataset_autocalibration_lowers_the_ate(full_noisy: dict[str, dict]
     got, given = on["calibration"]["estimated_offset"], on["calibration"]["given_offset"]
     assert got["r_rmse_deg"] < 0.5 * given["r_rmse_deg"]
     assert got["t_rmse_m"] < given["t_rmse_m"]
+
+
+@pytest.fixture(scope="module")
+def full_noisy_range(real_path: Path) -> dict[str, dict]:
+    """As ``full_noisy`` with the range sigma max(0.08 m, 0.045 x range), the spread of
+    dataset 6's range errors against its ground truth (about 3 + 3 minutes)."""
+    ds = load(MrclamConfig(dataset=real_path))
+
+    def cfg(on: bool) -> MrclamConfig:
+        return MrclamConfig(dataset=real_path, calib=on, calib_noise=True, range_sigma_per_m=0.045)
+
+    return {k: run_inproc(cfg(k == "on"), ds) for k in ("off", "on")}
+
+
+@pytest.mark.slow
+def test_full_dataset_autocalibration_with_range_sigma(full_noisy_range: dict[str, dict]) -> None:
+    """With the range-proportional sigma, auto-calibration lowers the ATE and halves the
+    extrinsics' rotation error; four of the five sensors come back within 2.5 deg.
+
+    Measured (experiments/results/table2-range0.045.md): ATE 0.1516 m (off), 0.1291 m (on);
+    rotation RMSE over robots 7.20 -> 3.54 deg; robots 1, 2, 3, 5 at -0.49, +1.75, +1.45,
+    +0.29 deg, robot 4 at -7.57 deg (given +0.41)."""
+    off, on = full_noisy_range["off"], full_noisy_range["on"]
+    assert on["final"]["T_WB"]["ate_m"] < 0.9 * off["final"]["T_WB"]["ate_m"]
+    got, given = on["calibration"]["estimated_offset"], on["calibration"]["given_offset"]
+    assert got["r_rmse_deg"] < 0.6 * given["r_rmse_deg"]
+    est = np.array(on["calibration"]["estimated_T_BS_xy_deg"])
+    assert np.all(np.abs(est[[0, 1, 2, 4], 2]) < 2.5), est[:, 2]

@@ -63,6 +63,9 @@ positive-definite system, and 1.5 is the middle of that interval. ``experiments.
 records the value it used and takes ``--omega`` to change it."""
 
 
+BLOCKS = ("robot", "variable")
+
+
 @dataclass(frozen=True)
 class GSSettings:
     omega: float = GS_OMEGA
@@ -75,10 +78,15 @@ class GSSettings:
     mu_min: float = 1e-9
     max_tries: int = 8
     relinearise: bool = True  # False: Choudhary et al.'s single linearisation
+    blocks: str = "robot"  # robot | variable (variable: with relinearise=False only)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.omega < 2.0:
             raise ValueError(f"omega must be in (0, 2), got {self.omega}")
+        if self.blocks not in BLOCKS:
+            raise ValueError(f"blocks must be one of {BLOCKS}, got {self.blocks!r}")
+        if self.blocks == "variable" and self.relinearise:
+            raise ValueError("blocks='variable' needs relinearise=False (one linearisation)")
 
 
 @dataclass
@@ -372,11 +380,23 @@ class LinearBlockSolver:
     """Choudhary et al.'s distributed Gauss-Seidel / SOR: one linearisation, linear sweeps.
 
     Their pose stage is a single Gauss-Newton step whose linear system is solved by block
-    sweeps over the robots. Here the whole graph is linearised once at the initial guess
-    (dead reckoning, factory calibration), ``H d = -g``; sweep ``k`` updates each robot's
-    block in order, ``d_i <- (1 - omega) d_i + omega H_ii^-1 (-g_i - sum_{j != i} H_ij d_j)``
-    (the neighbours' latest ``d_j``), and the estimate after it is ``X_0 (+) d``. The sweeps
-    converge to the Gauss-Newton step, not to the non-linear optimum."""
+    sweeps. Here the whole graph is linearised once at the initial guess (dead reckoning,
+    factory calibration), ``H d = -g``, and sweep ``k`` updates the blocks in order (robot
+    ``0``'s first),
+
+        ``d_b <- (1 - omega) d_b + omega H_bb^-1 (-g_b - sum_{c != b} H_bc d_c)``
+
+    with the latest ``d_c`` of every other block. The estimate after a sweep is ``X_0 (+) d``.
+    The sweeps converge to the Gauss-Newton step, not to the non-linear optimum.
+
+    ``blocks = "robot"``: one block per robot (its whole trajectory and calibration, solved
+    exactly). ``blocks = "variable"``: one block per variable (a 6-dof pose or a point), the
+    robots still taking their turns in order: the block Gauss-Seidel of Bertsekas and
+    Tsitsiklis at the granularity of the factor graph.
+
+    One sweep in closed form: with ``D`` the block diagonal of ``H`` and ``L``, ``U`` its
+    strictly lower and upper block triangles, ``(D + omega L) d' = -omega g + ((1 - omega) D -
+    omega U) d``; ``D + omega L`` is factorised once."""
 
     def __init__(self, prob: BlockProblem, s: GSSettings) -> None:
         self.prob, self.s = prob, s
@@ -388,24 +408,43 @@ class LinearBlockSolver:
 
         every = {name: np.arange(len(b.L_arr)) for name, b in prob.batches.items()}
         self.P0, self.Q0 = prob.P.copy(), prob.Q.copy()
-        H, self.g, _, _ = normal_equations(prob, every, self.P0, self.Q0, s, glob, int(base[-1]))
-        H = H.tocsr()
-        self.rows = [H[base[i] : base[i + 1]] for i in range(prob.n)]
-        self.lu = [
-            spla.splu(H[base[i] : base[i + 1], base[i] : base[i + 1]].tocsc())
-            for i in range(prob.n)
-        ]
-        self.d = np.zeros(int(base[-1]))
+        n_dof = int(base[-1])
+        H, self.g, _, _ = normal_equations(prob, every, self.P0, self.Q0, s, glob, n_dof)
+        self.H = H.tocsr()
+        self.block_of = self._partition(s.blocks)
+        self.n_blocks = int(self.block_of.max()) + 1 if len(self.block_of) else 0
+        coo = self.H.tocoo()
+        br, bc = self.block_of[coo.row], self.block_of[coo.col]
+        w = s.omega
+
+        def part(mask: np.ndarray, scale: float) -> sp.csc_matrix:
+            return sp.csc_matrix(
+                (scale * coo.data[mask], (coo.row[mask], coo.col[mask])), shape=self.H.shape
+            )
+
+        self.lu = spla.splu(part(br >= bc, 1.0) + part(br > bc, w - 1.0))  # D + omega L
+        self.rhs_op = part(br == bc, 1.0 - w) + part(br < bc, -w)  # (1 - omega) D - omega U
+        self.d = np.zeros(n_dof)
         self.accepted = self.rejected = 0  # no line search: every update is taken
 
+    def _partition(self, blocks: str) -> np.ndarray:
+        """Block index of every scalar unknown, increasing in sweep order (robot ``i``'s
+        tangent vector is its poses, 6 entries each, then its points, 3 each)."""
+        prob = self.prob
+        if blocks == "robot":
+            return np.repeat(np.arange(prob.n), prob.dim)
+        sizes = [
+            np.concatenate(
+                [np.full(len(prob.own_poses[i]), 6), np.full(len(prob.own_points[i]), 3)]
+            )
+            for i in range(prob.n)
+        ]
+        sizes_all = np.concatenate(sizes).astype(np.int64)
+        return np.repeat(np.arange(len(sizes_all)), sizes_all)
+
     def sweep(self) -> None:
-        prob, d, w = self.prob, self.d, self.s.omega
-        for i in range(prob.n):
-            lo, hi = self.base[i], self.base[i + 1]
-            # H_ii^-1 (-g_i - sum_{j != i} H_ij d_j) = H_ii^-1 (-g_i - H_i. d) + d_i
-            d_gs = self.lu[i].solve(-self.g[lo:hi] - self.rows[i] @ d) + d[lo:hi]
-            d[lo:hi] = (1.0 - w) * d[lo:hi] + w * d_gs
-            self.accepted += 1
+        self.d = self.lu.solve(-self.s.omega * self.g + self.rhs_op @ self.d)
+        self.accepted += self.n_blocks
         self._apply()
 
     def _apply(self) -> None:
