@@ -348,6 +348,24 @@ def lm_run(
     return _count(res), path
 
 
+def add_jobs_option(p: argparse.ArgumentParser) -> None:
+    """``--jobs N``: run the runs N at a time in worker processes (see :func:`prefetch`)."""
+    p.add_argument(
+        "--jobs",
+        type=_positive_int,
+        default=1,
+        help="runs at once, each in its own process (default 1; wall times per run are "
+        "then those of runs sharing the machine)",
+    )
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
 def prefetch(calls: Sequence[tuple[Callable[..., Any], tuple, dict]], jobs: int, bar: Bar) -> None:
     """Run the cached runs ``calls`` (``(lm_run or gbp_run, args, kwargs)``, no bar) in
     ``jobs`` worker processes, so that the caller's own pass then reads every result from

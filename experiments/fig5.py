@@ -55,17 +55,38 @@ def rlabel(r: float) -> str:
     return "Inf" if math.isinf(r) else f"{r:g} m"
 
 
+def outlier_config(args: Any, seed: int, robust: bool, frac: float) -> Any:
+    return C.make_config(args.robots, args.steps, seed, args.iters, robust=robust, outliers=frac)
+
+
+def radius_config(args: Any, seed: int, rad: float) -> Any:
+    r = None if math.isinf(rad) else rad
+    return C.make_config(args.robots, args.steps, seed, args.iters, robust=True, comm_range=r)
+
+
+def all_configs(args: Any) -> list[Any]:
+    """Every run of the figure, in the order :func:`run` reads them."""
+    out = [
+        outlier_config(args, s, robust, frac)
+        for robust in (True, False)
+        for frac in args.outliers
+        for s in range(args.seeds)
+    ]
+    return out + [radius_config(args, s, rad) for rad in args.radii for s in range(args.seeds)]
+
+
 def run(args: Any, bar: C.Bar) -> dict[str, Any]:
     runs = C.out_dir(args) / "runs"
-    n, T, it = args.robots, args.steps, args.iters
+    if args.jobs > 1:
+        calls = [(C.gbp_run, (cfg, runs), {"backend": args.backend}) for cfg in all_configs(args)]
+        C.prefetch(calls, args.jobs, bar)
     left: dict[str, Any] = {"dcs": {}, "nodcs": {}}
     for robust, key in ((True, "dcs"), (False, "nodcs")):
         for frac in args.outliers:
             fin, wall = [], []
             for s in range(args.seeds):
-                cfg = C.make_config(n, T, s, it, robust=robust, outliers=frac)
                 r, _ = C.gbp_run(
-                    cfg,
+                    outlier_config(args, s, robust, frac),
                     runs,
                     bar,
                     backend=args.backend,
@@ -82,11 +103,12 @@ def run(args: Any, bar: C.Bar) -> dict[str, Any]:
     for rad in args.radii:
         fin, pairs, wall = [], [], []
         for s in range(args.seeds):
-            cfg = C.make_config(
-                n, T, s, it, robust=True, comm_range=None if math.isinf(rad) else rad
-            )
             r, _ = C.gbp_run(
-                cfg, runs, bar, backend=args.backend, label=f"radius {rlabel(rad)} seed {s}"
+                radius_config(args, s, rad),
+                runs,
+                bar,
+                backend=args.backend,
+                label=f"radius {rlabel(rad)} seed {s}",
             )
             fin.append(r["final"])
             pairs.append(r["traffic"]["pairs_ever_in_range"])
@@ -99,9 +121,9 @@ def run(args: Any, bar: C.Bar) -> dict[str, Any]:
             "wall_s": C.mean_std(wall),
         }
     return {
-        "robots": n,
-        "steps": T,
-        "iters": it,
+        "robots": args.robots,
+        "steps": args.steps,
+        "iters": args.iters,
         "seeds": args.seeds,
         "outliers": args.outliers,
         "left": left,
@@ -218,6 +240,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--iters", type=int, default=None, help="GBP iterations per step")
     p.add_argument("--outliers", type=_floats, default=None, help="fractions, e.g. 0,0.2,0.4")
     p.add_argument("--radii", type=_floats, default=None, help="metres, e.g. 0,4,8,inf")
+    C.add_jobs_option(p)
     args = C.parse(p, argv, QUICK, FULL)
     out = C.out_dir(args)
     cmd = C.command_line(NAME, argv)

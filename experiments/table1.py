@@ -287,13 +287,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--steps", type=int, default=None, help="motions T (default 50)")
     p.add_argument("--iters", type=int, default=None, help="GBP iterations per step (default 30)")
-    p.add_argument(
-        "--jobs",
-        type=int,
-        default=1,
-        help="runs at once, each in its own process (default 1; wall times per run are "
-        "then those of runs sharing the machine)",
-    )
+    C.add_jobs_option(p)
     p.add_argument(
         "--add",
         action="store_true",
@@ -301,8 +295,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         "iterations and backend) and add or replace the N of this invocation",
     )
     args = C.parse(p, argv, QUICK, FULL)
-    if args.jobs < 1:
-        p.error(f"--jobs: must be >= 1, got {args.jobs}")
     out = C.out_dir(args)
     cmd = C.command_line(NAME, argv)
     kept = kept_rows(args, out) if args.add else {}

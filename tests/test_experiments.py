@@ -97,6 +97,27 @@ def test_table1_add_keeps_other_rows(tmp_path, capsys) -> None:
     assert _load(alone, "table1")["data"]["results"]["5"]["aggregate"] == rows["5"]["aggregate"]
 
 
+def test_fig5_jobs_give_the_same_numbers(tmp_path) -> None:
+    """``fig5 --jobs 2`` runs every configuration in two worker processes first; the figure's
+    numbers equal those of one run at a time, and a bad ``--jobs`` is refused by name."""
+    from experiments import fig5
+
+    tiny = ["--seeds", "1", "--robots", "4", "--steps", "2", "--iters", "2"]
+    tiny += ["--outliers", "0,0.4", "--radii", "0,inf"]
+    assert fig5.main([*tiny, "--out", str(tmp_path / "one")]) == 0
+    assert fig5.main([*tiny, "--jobs", "2", "--out", str(tmp_path / "two")]) == 0
+    one, two = _load(tmp_path / "one", "fig5")["data"], _load(tmp_path / "two", "fig5")["data"]
+
+    def finals(d: dict) -> list:
+        groups = [*d["left"]["dcs"].values(), *d["left"]["nodcs"].values(), *d["right"].values()]
+        return [g["per_seed"] for g in groups]
+
+    assert len(finals(one)) == 6  # 2 outlier fractions x DCS on/off, 2 radii
+    assert finals(one) == finals(two)
+    with pytest.raises(SystemExit):
+        fig5.main([*tiny, "--jobs", "0", "--out", str(tmp_path / "bad")])
+
+
 def test_block_gauss_seidel_reaches_lm() -> None:
     """Block GS on the whole graph converges to LM's optimum (N=4, T=3: same metrics to
     0.1 %); SOR with omega = 1.5 as well."""
