@@ -316,3 +316,21 @@ def test_full_dataset_autocalibration_with_range_sigma(full_noisy_range: dict[st
     assert got["r_rmse_deg"] < 0.6 * given["r_rmse_deg"]
     est = np.array(on["calibration"]["estimated_T_BS_xy_deg"])
     assert np.all(np.abs(est[[0, 1, 2, 4], 2]) < 2.5), est[:, 2]
+
+
+def test_table2_with_a_range_model_writes_its_own_files(tmp_path: Path) -> None:
+    """``experiments.table2 --range-sigma-per-m K`` writes ``table2-rangeK.md/.json`` (the
+    paper-settings ``table2.*`` untouched), records K and says which noise model it used."""
+    from experiments import table2
+
+    folder = _make(tmp_path / "d")
+    args = ["--dataset", str(folder), "--out", str(tmp_path), "--iters", "2", "--window", "3"]
+    assert table2.main([*args, "--range-sigma-per-m", "0.1"]) == 0
+    assert not (tmp_path / "table2.md").exists()
+    d = json.loads((tmp_path / "table2-range0.1.json").read_text())
+    assert d["meta"]["range_sigma_per_m"] == 0.1
+    assert [(r["noise"], r["autocalib"]) for r in d["rows"]] == table2.ROWS
+    assert "max(0.08 m, 0.1 x range)" in (tmp_path / "table2-range0.1.md").read_text()
+    with pytest.raises(SystemExit):
+        table2.main([*args, "--range-sigma-per-m", "-0.5"])
+    assert not (tmp_path / "table2-range-0.5.md").exists()
