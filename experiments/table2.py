@@ -165,19 +165,22 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+DATA_RANGE_NOISE = (
+    "against the Vicon ground truth at the grid times, dataset 6's range errors grow with the "
+    "range (standard deviation about 0.045 m per metre from 1 to 8 m)"
+)
+
+
 def noise_model_md(per_m: float) -> str:
+    """The sentence of ``table2*.md`` that names the range-bearing noise model."""
     if per_m == 0.0:
         return (
-            "Range-bearing sigma: the paper's constant (0.08 m, 2 deg). Against the Vicon "
-            "ground truth at the grid times, dataset 6's range errors grow with the range "
-            "(standard deviation about 0.045 m per metre from 1 to 8 m); "
-            "`--range-sigma-per-m 0.045` models that."
+            "Range-bearing sigma: the paper's constant (0.08 m, 2 deg); "
+            f"{DATA_RANGE_NOISE}, which `--range-sigma-per-m 0.045` models."
         )
     return (
-        f"Range-bearing sigma: range max(0.08 m, {per_m:g} x range), bearing 2 deg (the paper's "
-        "constant 0.08 m replaced by a range-proportional one; 0.045 m per metre is the "
-        "standard deviation of dataset 6's range errors against the Vicon ground truth at the "
-        "grid times, 1 to 8 m)."
+        f"Range-bearing sigma: range max(0.08 m, {per_m:g} x range), bearing 2 deg, in place "
+        f"of the paper's constant 0.08 m; {DATA_RANGE_NOISE}."
     )
 
 
