@@ -359,8 +359,8 @@ def build_problem(
 # ----------------------------------------------------------------------------- solver
 @dataclass(frozen=True)
 class LMSettings:
-    """GTSAM's ``LevenbergMarquardtParams`` defaults, except the iteration cap (100) and the
-    relative error tolerance (1e-6)."""
+    """GTSAM's ``LevenbergMarquardtParams`` defaults, except the iteration cap (100), the
+    relative error tolerance (1e-6) and the ordering (METIS)."""
 
     max_iterations: int = 100
     relative_error_tol: float = 1e-6
@@ -371,7 +371,10 @@ class LMSettings:
     lambda_upper_bound: float = 1e5
     lambda_lower_bound: float = 0.0
     min_model_fidelity: float = 1e-3
-    ordering: str = "COLAMD"  # or "METIS": ~1.5x faster elimination at N=64, T=50
+    # fill-reducing ordering of the elimination, "METIS" or "COLAMD" (GTSAM's default). One
+    # damped solve at N = 64 / 128, T = 50: METIS 2.4 s / 20 s, COLAMD 4.3 s / 40 s; the
+    # solutions agree to 1e-14 (same iterations and final error at N = 16, 32)
+    ordering: str = "METIS"
 
 
 def lm_params(s: LMSettings | None = None) -> gtsam.LevenbergMarquardtParams:
