@@ -42,6 +42,7 @@ from agent.gbp.settings import GBPSettings
 from agent.lie import se2
 from agent.robot import Obs, StartInfo
 from agent.robot_planar import LandmarkObs, PlanarRobot
+from coordinator.baselines.batch_map import MapSettings, solve_graph
 from coordinator.channel import Channel, ChannelConfig
 from coordinator.datasets.mrclam import PlanarDataset, build, load_raw
 from coordinator.metrics import metrics
@@ -368,6 +369,62 @@ def run_inproc(
     )
     res["config"]["backend"] = "inproc"
     return res
+
+
+def run_map(
+    cfg: MrclamConfig,
+    ds: PlanarDataset | None = None,
+    every: int = 10,
+    progress: Callable[[int, int], None] | None = None,
+    settings: MapSettings | None = None,
+) -> dict[str, Any]:
+    """The centralised reference: batch MAP (:mod:`coordinator.baselines.batch_map`) of the
+    same factors, over the whole run at once (no window, nothing marginalised).
+
+    The graph grows as in :func:`run_inproc` (each new pose dead-reckoned from the latest
+    estimate of the previous one) and is solved from its current estimates every ``every``
+    steps and after the last, so that each solve starts near its minimum: from dead
+    reckoning over the whole run (2.7 m ATE on dataset 6) the DCS cost's local minima stop it
+    at a higher cost. On dataset 6 (calibration noise, range sigma 0.045 per metre) solving
+    every 10 steps ends at cost 8242.8 (68 s), every 25 at 8271.3 (ATE 0.1246 against
+    0.1245 m, sensor rotations within 0.02 deg).
+    ``settings`` default to the run's DCS kernel (``gbp.robust``, ``gbp.dcs_phi``) and
+    :class:`MapSettings`' tolerances. The results schema of :func:`run_inproc`; ``map``
+    lists each solve's counters."""
+
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every!r}")
+    t0 = time.perf_counter()
+    ds = load(cfg) if ds is None else ds
+    sc = MrclamScenario(ds, cfg)
+    gbp = cfg.settings
+    graph = FactorGraph(gbp)
+    robots = [
+        PlanarRobot(i, start_info(sc.starts[i]), gbp, graph, window=None) for i in range(sc.n)
+    ]
+    settings = settings or MapSettings(robust=gbp.robust, dcs_phi=gbp.dcs_phi)
+    sensing_log: list[list[Sensing]] = []
+    solves = []
+    for t in range(1, sc.steps + 1):
+        step = sc.advance()
+        sensing_log.append(step)
+        for r in robots:
+            feed(r, step[r.id])
+        if t % every == 0 or t == sc.steps:
+            res = solve_graph(graph, settings)
+            solves.append({"step": t} | asdict(res))
+        if progress is not None:
+            progress(t, sc.steps)
+    est = estimates(robots)
+    out = results_from_estimates(
+        cfg, sc, est, sc.initial(sensing_log), [], time.perf_counter() - t0, {}
+    )
+    out["config"]["backend"] = "inproc"
+    out["config"]["solver"] = "map"
+    out["config"]["map_every"] = every
+    out["history"] = [{"step": sc.steps, "metrics": out["final"]}]
+    out["map"] = solves
+    return out
 
 
 def estimates(robots: list[PlanarRobot]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -28,7 +28,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from agent.gbp.settings import GBPSettings
-from coordinator.mrclam_run import MrclamConfig, default_dataset_path, load, run_inproc
+from coordinator.mrclam_run import MrclamConfig, default_dataset_path, load, run_inproc, run_map
 
 #: Table II of the paper: RMSE ATE [m] on MR.CLAM datasets 1-4 and their average.
 PAPER = {
@@ -55,8 +55,10 @@ def run_rows(
     console: Console,
     compensate: bool = False,
     range_sigma_per_m: float = 0.0,
+    centralised: bool = True,
 ) -> tuple[list[dict[str, Any]], int]:
-    """The four rows; returns them and the number of steps."""
+    """The four rows; returns them and the number of steps. With ``centralised`` each row
+    also gets the batch MAP of the same factors over the whole run (``run_map``)."""
     base = MrclamConfig(
         dataset=dataset,
         duration=duration,
@@ -103,6 +105,23 @@ def run_rows(
                     "paper_datasets_1_4_and_avg": PAPER[(noise, calib)],
                 }
             )
+            if centralised:
+                task = prog.add_task("  centralised MAP", total=steps)
+                m = run_map(
+                    cfg, ds, progress=lambda k, n, task=task: prog.update(task, completed=k)
+                )
+                mc = m["calibration"]
+                rows[-1]["map"] = {
+                    "ate_m": m["final"]["T_WB"]["ate_m"],
+                    "are_deg": m["final"]["T_WB"]["are_deg"],
+                    "T_BS_estimated_offset": mc["estimated_offset"],
+                    "T_BS_estimated_xy_deg": mc["estimated_T_BS_xy_deg"],
+                    "cost": m["map"][-1]["cost"],
+                    "solves": len(m["map"]),
+                    "stops": sorted({x["stop"] for x in m["map"]}),
+                    "every": m["config"]["map_every"],
+                    "wall_s": m["wall_s"],
+                }
             prog.advance(overall)
     return rows, steps
 
@@ -120,10 +139,16 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         "",
         noise_model_md(meta.get("range_sigma_per_m", 0.0)),
         "",
+    ]
+    has_map = all("map" in r for r in rows)
+    if has_map:
+        lines += [MAP_MD.format(every=rows[0]["map"]["every"]), ""]
+    lines += [
         "| Noise | Auto calib. | paper 1 | paper 2 | paper 3 | paper 4 | paper avg. "
         "| **ours ATE [m]** | ours ARE [deg] | T_BS offset given -> estimated "
-        "(RMSE over robots) | wall [s] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "(RMSE over robots) | wall [s] |"
+        + (" centralised MAP: ATE [m] | MAP T_BS offset |" if has_map else ""),
+        "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if has_map else ""),
     ]
     for r in rows:
         p = r["paper_datasets_1_4_and_avg"]
@@ -135,11 +160,17 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
             )
         else:
             off = f"{g['t_rmse_m']:.3f} m, {g['r_rmse_deg']:.2f} deg (held fixed)"
-        lines.append(
+        row = (
             f"| {mark(r['noise'])} | {mark(r['autocalib'])} | "
             + " | ".join(f"{x:.4g}" for x in p)
             + f" | **{r['ate_m']:.4f}** | {r['are_deg']:.2f} | {off} | {r['wall_s']:.0f} |"
         )
+        if has_map:
+            m = r["map"]
+            mo = m["T_BS_estimated_offset"]
+            moff = f"{mo['t_rmse_m']:.3f} m, {mo['r_rmse_deg']:.2f} deg" if r["autocalib"] else "-"
+            row += f" {m['ate_m']:.4f} | {moff} |"
+        lines.append(row)
     dr = rows[0]["dead_reckoning_ate_m"]
     lines += [
         "",
@@ -148,8 +179,8 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         "Sensor extrinsic per robot (x [m], y [m], theta [deg]; the truth is the identity), "
         "runs with auto-calibration:",
         "",
-        "| Noise | robot | given | estimated |",
-        "|---|---|---|---|",
+        "| Noise | robot | given | estimated |" + (" centralised MAP |" if has_map else ""),
+        "|---|---|---|---|" + ("---|" if has_map else ""),
     ]
     for r in rows:
         if not r["autocalib"] or "T_BS_given_xy_deg" not in r:
@@ -157,13 +188,25 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         for i, (g, e) in enumerate(
             zip(r["T_BS_given_xy_deg"], r["T_BS_estimated_xy_deg"], strict=True)
         ):
-            lines.append(
+            line = (
                 f"| {mark(r['noise'])} | {meta.get('subjects', list(range(1, 6)))[i]} | "
                 f"{g[0]:+.3f}, {g[1]:+.3f}, {g[2]:+.2f} | {e[0]:+.3f}, {e[1]:+.3f}, {e[2]:+.2f} |"
             )
+            if has_map:
+                c = r["map"]["T_BS_estimated_xy_deg"][i]
+                line += f" {c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.2f} |"
+            lines.append(line)
     lines.append("")
     return "\n".join(lines)
 
+
+MAP_MD = (
+    "Centralised MAP: the batch solution of the same factors over the whole run at once "
+    "(Levenberg-Marquardt, `coordinator/baselines/batch_map.py`; no window, nothing "
+    "marginalised; solved every {every} steps as the graph grows, each solve started from "
+    "the previous one). It is the estimate this model gives with all data in one place; "
+    "GBP's distance from it is what the sliding window and the distribution cost."
+)
 
 DATA_RANGE_NOISE = (
     "against the Vicon ground truth at the grid times, dataset 6's range errors grow with the "
@@ -214,6 +257,11 @@ def main(argv: list[str] | None = None) -> int:
         help="range sigma max(0.08 m, this * range); 0 (default): the paper's constant. "
         "Writes table2-range<value>.md/.json instead of table2.md/.json",
     )
+    p.add_argument(
+        "--no-map",
+        action="store_true",
+        help="leave out the centralised MAP of each row (about a minute per row)",
+    )
     a = p.parse_args(argv)
     if not (0.0 <= a.range_sigma_per_m < float("inf")):
         p.error(f"--range-sigma-per-m: invalid value {a.range_sigma_per_m!r} (>= 0)")
@@ -236,6 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         console,
         a.motion_compensation,
         a.range_sigma_per_m,
+        not a.no_map,
     )
     meta = {
         "command": "python -m experiments.table2 "

@@ -18,6 +18,7 @@ from coordinator.mrclam_run import (
     MrclamScenario,
     load,
     run_inproc,
+    run_map,
     run_zenoh,
     write_outputs,
     yaw_quaternion,
@@ -318,6 +319,31 @@ def test_full_dataset_autocalibration_with_range_sigma(full_noisy_range: dict[st
     assert np.all(np.abs(est[[0, 1, 2, 4], 2]) < 2.5), est[:, 2]
 
 
+@pytest.mark.slow
+def test_full_dataset_gbp_beside_its_centralised_map(
+    real_path: Path, full_noisy_range: dict[str, dict]
+) -> None:
+    """The batch MAP of the same factors over the whole run (no window) bounds what any
+    solver of this model can reach: windowed GBP is within 5 % of its ATE. The MAP itself
+    puts robot 4's sensor 4 deg off the identity (the readings fit the identity on the true
+    poses, see the README), so that offset is the model's, not GBP's; the window doubles it.
+
+    Measured: ATE 0.1246 m (MAP) against 0.1291 m (GBP); robot 4 at -4.16 deg (MAP) and
+    -7.57 deg (GBP); the other four within 1.5 deg in the MAP."""
+    cfg = MrclamConfig(dataset=real_path, calib_noise=True, range_sigma_per_m=0.045)
+    m = run_map(cfg)
+    gbp = full_noisy_range["on"]
+    assert {s["stop"] for s in m["map"]} == {"rel_tol"}
+    assert (
+        m["final"]["T_WB"]["ate_m"]
+        < gbp["final"]["T_WB"]["ate_m"]
+        < 1.05 * m["final"]["T_WB"]["ate_m"]
+    )
+    est = np.array(m["calibration"]["estimated_T_BS_xy_deg"])
+    assert np.all(np.abs(est[[0, 1, 2, 4], 2]) < 1.6), est[:, 2]
+    assert -5.0 < est[3, 2] < -3.0
+
+
 def test_table2_with_a_range_model_writes_its_own_files(tmp_path: Path) -> None:
     """``experiments.table2 --range-sigma-per-m K`` writes ``table2-rangeK.md/.json`` (the
     paper-settings ``table2.*`` untouched), records K and says which noise model it used."""
@@ -330,7 +356,15 @@ def test_table2_with_a_range_model_writes_its_own_files(tmp_path: Path) -> None:
     d = json.loads((tmp_path / "table2-range0.1.json").read_text())
     assert d["meta"]["range_sigma_per_m"] == 0.1
     assert [(r["noise"], r["autocalib"]) for r in d["rows"]] == table2.ROWS
-    assert "max(0.08 m, 0.1 x range)" in (tmp_path / "table2-range0.1.md").read_text()
+    md = (tmp_path / "table2-range0.1.md").read_text()
+    assert "max(0.08 m, 0.1 x range)" in md
+    # each row beside the centralised MAP of the same factors, converged
+    assert "centralised MAP" in md
+    for r in d["rows"]:
+        assert np.isfinite(r["map"]["ate_m"]) and r["map"]["stops"] == ["rel_tol"]
+    assert table2.main([*args, "--no-map"]) == 0
+    assert all("map" not in r for r in json.loads((tmp_path / "table2.json").read_text())["rows"])
+    assert "centralised MAP" not in (tmp_path / "table2.md").read_text()
     with pytest.raises(SystemExit):
         table2.main([*args, "--range-sigma-per-m", "-0.5"])
     assert not (tmp_path / "table2-range-0.5.md").exists()
