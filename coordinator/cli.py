@@ -265,7 +265,7 @@ def print_faults(res: dict, console: Console | None = None) -> None:
 
 def cmd_mrclam(a: argparse.Namespace) -> int:
     from coordinator.datasets.mrclam import DatasetError
-    from coordinator.mrclam_run import MrclamConfig, load, write_outputs
+    from coordinator.mrclam_run import MrclamConfig, load, run_map, write_outputs
     from coordinator.mrclam_run import run as run_mrclam
 
     console = Console()
@@ -280,6 +280,10 @@ def cmd_mrclam(a: argparse.Namespace) -> int:
     for name, value, ok in checks:
         if not ok:
             raise ConfigError(f"{name}: invalid value {value!r}")
+    if a.solver == "map" and a.backend != "inproc":
+        raise ConfigError(
+            f"--solver map: runs in process (centralised); --backend {a.backend} is for GBP"
+        )
     gbp = GBPSettings(
         seed=a.seed,
         robust=a.robust,
@@ -310,11 +314,15 @@ def cmd_mrclam(a: argparse.Namespace) -> int:
     console.print(
         f"MR.CLAM {cfg.dataset.name}: {len(ds.robots)} robots, {steps} steps of {cfg.dt} s, "
         f"window {cfg.window}, calib {'on' if cfg.calib else 'off'}, "
-        f"calib noise {'on' if cfg.calib_noise else 'off'}, backend {cfg.backend}"
+        f"calib noise {'on' if cfg.calib_noise else 'off'}, "
+        + ("centralised batch MAP" if a.solver == "map" else f"GBP, backend {cfg.backend}")
     )
     with progress_bar(console) as prog:
         progress = named_tasks(prog)
-        res = run_mrclam(cfg, out, ds, progress)
+        if a.solver == "map":
+            res = run_map(cfg, ds, progress=lambda k, n: progress("steps", k, n))
+        else:
+            res = run_mrclam(cfg, out, ds, progress)
     paths = write_outputs(out, res, ds)
     print_report(res, console)
     cal = res["calibration"]
@@ -366,6 +374,13 @@ def main(argv: list[str] | None = None) -> int:
     pm.add_argument("--dropout", type=float, default=0.3, help="internal and external")
     pm.add_argument("--robust", action=argparse.BooleanOptionalAction, default=True)
     pm.add_argument("--backend", choices=["inproc", "zenoh"], default="inproc")
+    pm.add_argument(
+        "--solver",
+        choices=["gbp", "map"],
+        default="gbp",
+        help="gbp (default): sliding-window GBP; map: the centralised batch MAP of the same "
+        "factors over the whole run (coordinator/baselines/batch_map.py)",
+    )
     pm.add_argument(
         "--range-sigma-per-m",
         type=float,

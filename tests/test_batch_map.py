@@ -100,18 +100,18 @@ def real_path() -> Path:
 
 @pytest.mark.slow
 def test_mrclam_map_equals_gbp_without_a_window(real_path: Path) -> None:
-    """The first 100 s, calibration noise and auto-calibration on, range sigma 0.045 per
+    """The first 200 s, calibration noise and auto-calibration on, range sigma 0.045 per
     metre: GBP with a window longer than the run (nothing marginalised) against the batch
-    MAP of the same factors. Measured: ATE 0.1186 (GBP) and 0.1186 m (MAP), sensor rotations
-    differing by at most 0.04 deg."""
+    MAP of the same factors. Measured: ATE 0.1414 m (GBP) and 0.1407 m (MAP), sensor
+    rotations differing by at most 0.43 deg (about 90 s)."""
     from coordinator.mrclam_run import MrclamConfig, run_inproc, run_map
 
     cfg = MrclamConfig(
-        dataset=real_path, duration=100.0, window=200, calib_noise=True, range_sigma_per_m=0.045
+        dataset=real_path, duration=200.0, window=300, calib_noise=True, range_sigma_per_m=0.045
     )
     g = run_inproc(cfg)
     m = run_map(cfg)
     assert all(s["stop"] == "rel_tol" for s in m["map"])
     assert m["final"]["T_WB"]["ate_m"] == pytest.approx(g["final"]["T_WB"]["ate_m"], rel=0.01)
     rot = lambda r: np.array([x[2] for x in r["calibration"]["estimated_T_BS_xy_deg"]])  # noqa: E731
-    assert np.abs(rot(m) - rot(g)).max() < 0.2
+    assert np.abs(rot(m) - rot(g)).max() < 0.6

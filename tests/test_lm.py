@@ -207,15 +207,19 @@ def test_batch_cache_is_only_used_for_the_primed_values():
         (True, True, "COLAMD"),
         (False, True, "COLAMD"),
         (True, False, "METIS"),
+        (True, False, "auto"),
     ],
 )
 def test_python_lm_equals_gtsam_optimizer(calib, robust, ordering):
-    world = World(WorldConfig(robots=6, steps=5, seed=0))
-    sensing = [world.advance() for _ in range(5)]
+    # METIS needs a problem of some size (see lm.resolve_ordering): 12 robots, 20 steps
+    robots, steps = (12, 20) if ordering != "COLAMD" else (6, 5)
+    world = World(WorldConfig(robots=robots, steps=steps, seed=0))
+    sensing = [world.advance() for _ in range(steps)]
     prob = lm.build_problem(world, sensing, calib=calib, robust=robust)
     settings = lm.LMSettings(ordering=ordering)
     ours = lm.levenberg_marquardt(prob.graph, prob.values, settings, prob.linearize)
-    opt = gtsam.LevenbergMarquardtOptimizer(prob.graph, prob.values, lm.lm_params(settings))
+    params = lm.lm_params(settings, prob.values.size())
+    opt = gtsam.LevenbergMarquardtOptimizer(prob.graph, prob.values, params)
     theirs = opt.optimize()
     assert ours.iterations == opt.iterations()
     assert ours.error == pytest.approx(prob.graph.error(theirs), rel=1e-12)
@@ -278,3 +282,12 @@ def test_calibrating_beats_factory_extrinsics():
     assert on["final"]["T_BS"]["are_deg"] < 0.25 * on["initial"]["T_BS"]["are_deg"]
     assert on["final"]["t_BM"]["ate_m"] < 0.5 * on["initial"]["t_BM"]["ate_m"]
     assert off["final"]["T_BS"] == off["initial"]["T_BS"]
+
+
+def test_auto_ordering_is_colamd_on_small_problems():
+    s = lm.LMSettings()
+    assert lm.resolve_ordering(s, lm.METIS_MIN_VARIABLES - 1) == "COLAMD"
+    assert lm.resolve_ordering(s, lm.METIS_MIN_VARIABLES) == "METIS"
+    assert lm.resolve_ordering(lm.LMSettings(ordering="COLAMD"), 10**6) == "COLAMD"
+    with pytest.raises(ValueError, match="ordering"):
+        lm.resolve_ordering(lm.LMSettings(ordering="AMD"), 10)

@@ -164,6 +164,42 @@ def test_real_observations_match_geometry(ds: PlanarDataset, robots: bool) -> No
     assert np.percentile(dr, 90) < 0.5
 
 
+def test_real_readings_fit_the_identity_extrinsic_on_the_true_poses(ds: PlanarDataset) -> None:
+    """On the ground-truth poses, each robot's readings (landmarks and robots, robust fit,
+    range sigma max(0.08 m, 0.045 x range), bearing 2 deg) put its camera at the body origin,
+    aligned with the body: the sensor extrinsic the estimator should recover is the
+    identity. Measured: rotations -0.21, +0.28, -0.27, -0.11, -0.14 deg, translations within
+    0.05 m."""
+    from scipy.optimize import least_squares
+
+    gts = {r.subject: r.gt for r in ds.robots}
+    for r in ds.robots:
+        A = np.array(
+            [
+                (
+                    *r.gt[o.k],
+                    *(gts[o.subject][o.k][:2] if o.is_robot else ds.landmarks[o.subject][0]),
+                    o.range,
+                    o.bearing,
+                )
+                for o in r.observations
+            ]
+        )
+
+        def residuals(q: np.ndarray, A: np.ndarray = A) -> np.ndarray:
+            x, y, th = A[:, 0], A[:, 1], A[:, 2]
+            sx = x + np.cos(th) * q[0] - np.sin(th) * q[1]
+            sy = y + np.sin(th) * q[0] + np.cos(th) * q[1]
+            dx, dy = A[:, 3] - sx, A[:, 4] - sy
+            er = (A[:, 5] - np.hypot(dx, dy)) / np.maximum(0.08, 0.045 * A[:, 5])
+            eb = _wrap(A[:, 6] - np.arctan2(dy, dx) + th + q[2]) / np.radians(2.0)
+            return np.concatenate([er, eb])
+
+        q = least_squares(residuals, np.zeros(3), loss="huber", f_scale=3.0).x
+        assert abs(np.degrees(q[2])) < 0.5, (r.subject, q)
+        assert np.hypot(q[0], q[1]) < 0.06, (r.subject, q)
+
+
 def test_real_build_window(raw: RawDataset, ds: PlanarDataset) -> None:
     sub = build(raw, dt=0.5, t_start=ds.times[10], duration=30.0)
     assert sub.times.shape == (61,)

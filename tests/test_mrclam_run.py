@@ -246,6 +246,27 @@ def test_cli_bad_settings_exit_2(tmp_path: Path, capsys) -> None:
     assert "--window" in capsys.readouterr().err
     assert cli.main(["mrclam", "--dataset", str(folder), "--duration", "1e4"]) == 2
     assert "grid end" in capsys.readouterr().err
+    assert (
+        cli.main(["mrclam", "--dataset", str(folder), "--solver", "map", "--backend", "zenoh"]) == 2
+    )
+    assert "--solver map" in capsys.readouterr().err
+
+
+def test_cli_solver_map_writes_the_same_outputs(tmp_path: Path) -> None:
+    """``swarm mrclam --solver map``: the centralised MAP in the results schema, with its
+    plot and TUM files; with a window longer than the run, GBP converges to the same
+    estimate (measured on this synthetic set, whose readings contradict its ground truth:
+    ATE 1.4315 m MAP, 1.4313 m GBP)."""
+    folder = _make(tmp_path / "d")
+    base = ["mrclam", "--dataset", str(folder), "--window", "20"]
+    assert cli.main([*base, "--solver", "map", "--out", str(tmp_path / "map")]) == 0
+    assert cli.main([*base, "--out", str(tmp_path / "gbp")]) == 0
+    m = json.loads((tmp_path / "map" / "results.json").read_text())
+    g = json.loads((tmp_path / "gbp" / "results.json").read_text())
+    assert m["config"]["solver"] == "map" and {s["stop"] for s in m["map"]} == {"rel_tol"}
+    assert (tmp_path / "map" / "trajectories.png").exists()
+    assert np.loadtxt(tmp_path / "map" / "tum" / "robot1_est.tum").shape == (11, 8)
+    assert m["final"]["T_WB"]["ate_m"] == pytest.approx(g["final"]["T_WB"]["ate_m"], rel=0.01)
 
 
 # --------------------------------------------------------------------------- full data

@@ -360,7 +360,7 @@ def build_problem(
 @dataclass(frozen=True)
 class LMSettings:
     """GTSAM's ``LevenbergMarquardtParams`` defaults, except the iteration cap (100), the
-    relative error tolerance (1e-6) and the ordering (METIS)."""
+    relative error tolerance (1e-6) and the ordering ("auto", see :func:`resolve_ordering`)."""
 
     max_iterations: int = 100
     relative_error_tol: float = 1e-6
@@ -371,14 +371,31 @@ class LMSettings:
     lambda_upper_bound: float = 1e5
     lambda_lower_bound: float = 0.0
     min_model_fidelity: float = 1e-3
-    # fill-reducing ordering of the elimination, "METIS" or "COLAMD" (GTSAM's default). One
-    # damped solve at N = 64 / 128, T = 50: METIS 2.4 s / 20 s, COLAMD 4.3 s / 40 s; the
-    # solutions agree to 1e-14 (same iterations and final error at N = 16, 32)
-    ordering: str = "METIS"
+    ordering: str = "auto"  # fill-reducing ordering: "auto", "METIS" or "COLAMD"
 
 
-def lm_params(s: LMSettings | None = None) -> gtsam.LevenbergMarquardtParams:
-    """The same settings as GTSAM parameters (for ``gtsam.LevenbergMarquardtOptimizer``)."""
+METIS_MIN_VARIABLES = 500
+
+
+def resolve_ordering(s: LMSettings, n_variables: int) -> str:
+    """The elimination ordering ``s.ordering`` names; ``"auto"`` is METIS from
+    :data:`METIS_MIN_VARIABLES` variables up, else COLAMD (GTSAM's default).
+
+    Why: one damped solve at N = 64 / 128, T = 50 took 2.4 s / 20 s with METIS against
+    4.3 s / 40 s with COLAMD, the solutions equal to 1e-14 (same iterations and final error
+    at N = 16, 32); but GTSAM's METIS ordering crashed the process (segmentation fault, double
+    free) on problems of 2-8 robots and 2-5 steps (at most about 60 variables), while every
+    size tried from 600 variables up (N = 6..20, T = 20..60) ran."""
+    if s.ordering == "auto":
+        return "METIS" if n_variables >= METIS_MIN_VARIABLES else "COLAMD"
+    if s.ordering not in ("COLAMD", "METIS"):
+        raise ValueError(f"ordering must be auto, COLAMD or METIS, got {s.ordering!r}")
+    return s.ordering
+
+
+def lm_params(s: LMSettings | None = None, n_variables: int = 0) -> gtsam.LevenbergMarquardtParams:
+    """The same settings as GTSAM parameters (for ``gtsam.LevenbergMarquardtOptimizer``);
+    ``n_variables`` resolves the ``"auto"`` ordering."""
     s = s or LMSettings()
     p = gtsam.LevenbergMarquardtParams()
     p.setMaxIterations(s.max_iterations)
@@ -389,7 +406,7 @@ def lm_params(s: LMSettings | None = None) -> gtsam.LevenbergMarquardtParams:
     p.setlambdaFactor(s.lambda_factor)
     p.setlambdaUpperBound(s.lambda_upper_bound)
     p.setlambdaLowerBound(s.lambda_lower_bound)
-    p.setOrderingType(s.ordering)
+    p.setOrderingType(resolve_ordering(s, n_variables))
     return p
 
 
@@ -422,12 +439,10 @@ def levenberg_marquardt(
     """
     s = s or LMSettings()
     lin = linearize or graph.linearize
-    if s.ordering == "COLAMD":
-        ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
-    elif s.ordering == "METIS":
+    if resolve_ordering(s, values.size()) == "METIS":
         ordering = gtsam.Ordering.MetisNonlinearFactorGraph(graph)
     else:
-        raise ValueError(f"ordering must be COLAMD or METIS, got {s.ordering!r}")
+        ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
     dims = values.dims()
     eyes = {d: np.eye(d) for d in set(dims.values())}
     zeros = {d: np.zeros(d) for d in set(dims.values())}
