@@ -313,6 +313,19 @@ def results_from_estimates(
     }
 
 
+def swarm(
+    cfg: MrclamConfig, ds: PlanarDataset | None, window: int | None
+) -> tuple[MrclamScenario, FactorGraph, list[PlanarRobot]]:
+    """The scenario and every robot on one shared graph (``window=None``: no window)."""
+    sc = MrclamScenario(load(cfg) if ds is None else ds, cfg)
+    graph = FactorGraph(cfg.settings)
+    robots = [
+        PlanarRobot(i, start_info(sc.starts[i]), cfg.settings, graph, window=window)
+        for i in range(sc.n)
+    ]
+    return sc, graph, robots
+
+
 def run_inproc(
     cfg: MrclamConfig,
     ds: PlanarDataset | None = None,
@@ -320,13 +333,8 @@ def run_inproc(
 ) -> dict[str, Any]:
     """All robots in this process, one shared graph, remote edges through the channel."""
     t0 = time.perf_counter()
-    ds = load(cfg) if ds is None else ds
-    sc = MrclamScenario(ds, cfg)
+    sc, graph, robots = swarm(cfg, ds, cfg.window)
     gbp = cfg.settings
-    graph = FactorGraph(gbp)
-    robots = [
-        PlanarRobot(i, start_info(sc.starts[i]), gbp, graph, window=cfg.window) for i in range(sc.n)
-    ]
     channel = Channel(ChannelConfig(seed=cfg.seed))
     sensing_log: list[list[Sensing]] = []
     history = []
@@ -395,13 +403,8 @@ def run_map(
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every!r}")
     t0 = time.perf_counter()
-    ds = load(cfg) if ds is None else ds
-    sc = MrclamScenario(ds, cfg)
+    sc, graph, robots = swarm(cfg, ds, None)
     gbp = cfg.settings
-    graph = FactorGraph(gbp)
-    robots = [
-        PlanarRobot(i, start_info(sc.starts[i]), gbp, graph, window=None) for i in range(sc.n)
-    ]
     settings = settings or MapSettings(robust=gbp.robust, dcs_phi=gbp.dcs_phi)
     sensing_log: list[list[Sensing]] = []
     solves = []

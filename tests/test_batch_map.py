@@ -88,16 +88,6 @@ def test_refuses_window_priors_and_bad_settings() -> None:
 
 
 # ----------------------------------------------------------------------------- MR.CLAM
-@pytest.fixture(scope="module")
-def real_path() -> Path:
-    from tests.test_mrclam import _dataset_path
-
-    p = _dataset_path()
-    if not (p / "Barcodes.dat").exists():
-        pytest.skip(f"MR.CLAM dataset 6 not found at {p}")
-    return p
-
-
 @pytest.mark.slow
 def test_mrclam_map_equals_gbp_without_a_window(real_path: Path) -> None:
     """The first 200 s, calibration noise and auto-calibration on, range sigma 0.045 per

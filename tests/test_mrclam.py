@@ -35,14 +35,6 @@ def _dataset_path() -> Path:
 
 
 @pytest.fixture(scope="module")
-def real_path() -> Path:
-    p = _dataset_path()
-    if not (p / "Barcodes.dat").exists():
-        pytest.skip(f"MR.CLAM dataset 6 not found at {p}")
-    return p
-
-
-@pytest.fixture(scope="module")
 def raw(real_path: Path) -> RawDataset:
     return load_raw(real_path)
 

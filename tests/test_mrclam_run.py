@@ -23,15 +23,7 @@ from coordinator.mrclam_run import (
     write_outputs,
     yaw_quaternion,
 )
-from tests.test_mrclam import _corrupt, _dataset_path, _make
-
-
-@pytest.fixture(scope="module")
-def real_path() -> Path:
-    p = _dataset_path()
-    if not (p / "Barcodes.dat").exists():
-        pytest.skip(f"MR.CLAM dataset 6 not found at {p}")
-    return p
+from tests.test_mrclam import _corrupt, _make
 
 
 def short(path: Path, **kw) -> MrclamConfig:
