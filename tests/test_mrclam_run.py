@@ -292,7 +292,9 @@ def test_full_dataset_runs(full_noisy: dict[str, dict]) -> None:
     strict=False,
     reason="not reproduced on dataset 6 with the paper's constant range sigma: ATE 0.2224 m with "
     "auto-calibration against 0.2185 m without; robot 4's extrinsic goes to -17 deg (see "
-    "experiments/results/table2.md); with the range-proportional sigma it holds (next test)",
+    "experiments/results/table2.md; the centralised MAP of the same factors does lower it, "
+    "0.2055 -> 0.2017 m, so the sliding window is what loses it); with the range-proportional "
+    "sigma it holds (next test)",
 )
 def test_full_dataset_autocalibration_lowers_the_ate(full_noisy: dict[str, dict]) -> None:
     """The paper's Table II claim: with calibration noise, auto-calibration lowers the ATE
