@@ -43,6 +43,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from agent.gbp.graph import FactorGraph
+from coordinator.baselines.normal_equations import NormalEquations
 
 
 @dataclass(frozen=True)
@@ -154,10 +155,7 @@ class GraphProblem:
 
     def normal_equations(self, P: dict[str, np.ndarray]) -> tuple[sp.csc_matrix, np.ndarray, float]:
         """``H``, ``g`` and ``C`` at ``P``."""
-        g = np.zeros(self.dim)
-        hr: list[np.ndarray] = []
-        hc: list[np.ndarray] = []
-        hv: list[np.ndarray] = []
+        ne = NormalEquations(self.dim)
         total = 0.0
         for blk, rows in self.blocks:
             ft = blk.ftype
@@ -166,27 +164,12 @@ class GraphProblem:
             E = np.einsum("ni,nij,nj->n", r, L, r)
             rho, w = self._weights(self.s.robust and ft.robust, E)
             total += float(rho.sum())
-            W = w[:, None, None] * L
-            WJ = W @ J
-            Wr = np.einsum("nij,nj->ni", W, r)
-            cols = np.cumsum([0] + [space.dim for space in ft.slots])
-            glob = [
-                self.offset[space.name] + space.dim * r_[:, None] + np.arange(space.dim)
+            offsets = [
+                self.offset[space.name] + space.dim * r_
                 for space, r_ in zip(ft.slots, rows, strict=True)
             ]
-            for a in range(len(ft.slots)):
-                Ja = J[:, :, cols[a] : cols[a + 1]]
-                np.add.at(g, glob[a], np.einsum("nij,ni->nj", Ja, Wr))
-                for c in range(len(ft.slots)):
-                    blk_ac = np.swapaxes(Ja, -1, -2) @ WJ[:, :, cols[c] : cols[c + 1]]
-                    hr.append(np.broadcast_to(glob[a][:, :, None], blk_ac.shape).ravel())
-                    hc.append(np.broadcast_to(glob[c][:, None, :], blk_ac.shape).ravel())
-                    hv.append(blk_ac.ravel())
-        H = sp.coo_matrix(
-            (np.concatenate(hv), (np.concatenate(hr), np.concatenate(hc))),
-            shape=(self.dim, self.dim),
-        ).tocsc()
-        return H, g, total
+            ne.add(r, J, w[:, None, None] * L, offsets, [space.dim for space in ft.slots])
+        return ne.H(), ne.g, total
 
 
 def solve_graph(graph: FactorGraph, s: MapSettings | None = None) -> MapResult:

@@ -51,6 +51,7 @@ from agent import factors as F
 from agent.factors.base import FactorType
 from agent.gbp.spaces import SE3
 from agent.robot import info
+from coordinator.baselines.normal_equations import NormalEquations
 from coordinator.metrics import metrics
 from coordinator.sim import initial_estimates
 from coordinator.world import Sensing, World
@@ -270,10 +271,7 @@ def normal_equations(
     with ``W = w L`` (``w`` the frozen DCS weight when robust). ``offsets(space, rows)`` places
     each slot's variable in the ``dim``-long tangent vector, ``-1`` for a variable held fixed.
     Returns ``(H, g, weights, cost)`` with ``cost = sum w r^T L r``."""
-    g = np.zeros(dim)
-    rows_h: list[np.ndarray] = []
-    cols_h: list[np.ndarray] = []
-    vals_h: list[np.ndarray] = []
+    ne = NormalEquations(dim)
     weights: dict[str, np.ndarray] = {}
     cost = 0.0
     for name, idx in items.items():
@@ -286,34 +284,9 @@ def normal_equations(
             w = np.minimum(1.0, 2.0 * s.dcs_phi / (s.dcs_phi + E)) ** 2
         weights[name] = w
         cost += float(np.sum(w * E))
-        W = w[:, None, None] * L
-        WJ = W @ J
-        Wr = np.einsum("nij,nj->ni", W, r)
-        col0 = np.cumsum([0] + [sp_.dim for sp_ in b.ftype.slots])
         offs = [offsets(sp_, b.slot_rows[k][idx]) for k, sp_ in enumerate(b.ftype.slots)]
-        for a, spa in enumerate(b.ftype.slots):
-            Ja = J[:, :, col0[a] : col0[a + 1]]
-            sel = np.flatnonzero(offs[a] >= 0)
-            if len(sel) == 0:
-                continue
-            ga = np.einsum("nij,ni->nj", Ja[sel], Wr[sel])
-            np.add.at(g, offs[a][sel][:, None] + np.arange(spa.dim), ga)
-            for c, spc in enumerate(b.ftype.slots):
-                both = np.flatnonzero((offs[a] >= 0) & (offs[c] >= 0))
-                if len(both) == 0:
-                    continue
-                Jc_w = WJ[both][:, :, col0[c] : col0[c + 1]]
-                blk = np.swapaxes(Ja[both], -1, -2) @ Jc_w  # (n, da, dc)
-                ra = offs[a][both][:, None, None] + np.arange(spa.dim)[None, :, None]
-                cc = offs[c][both][:, None, None] + np.arange(spc.dim)[None, None, :]
-                rows_h.append(np.broadcast_to(ra, blk.shape).ravel())
-                cols_h.append(np.broadcast_to(cc, blk.shape).ravel())
-                vals_h.append(blk.ravel())
-    H = sp.coo_matrix(
-        (np.concatenate(vals_h), (np.concatenate(rows_h), np.concatenate(cols_h))),
-        shape=(dim, dim),
-    ).tocsc()
-    return H, g, weights, cost
+        ne.add(r, J, w[:, None, None] * L, offs, [sp_.dim for sp_ in b.ftype.slots])
+    return ne.H(), ne.g, weights, cost
 
 
 class BlockSolver:
