@@ -285,8 +285,14 @@ class Agent:
         if rep.planar:
             from agent.robot_planar import PlanarRobot
 
-            window = rep.settings.get("planar", {}).get("window")
-            self.robot = PlanarRobot(rep.robot_id, start, settings, window=window)
+            planar = rep.settings.get("planar", {})
+            self.robot = PlanarRobot(
+                rep.robot_id,
+                start,
+                settings,
+                window=planar.get("window"),
+                window_prior=planar.get("window_prior", "joint"),
+            )
         else:
             self.robot = Robot(rep.robot_id, start, settings)
         instance = str(control.get("instance", ""))

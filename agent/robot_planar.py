@@ -28,12 +28,21 @@ artificial noise (the paper's uncalibrated setting); its prior sigmas say how mu
 
 Sliding window (``window = W``, paper: 30 timesteps): after step ``t``'s measurements are
 added, the variables of timestep ``t - W`` (``T_WB``, and ``T_WS``/``t_WM`` where they
-exist) are marginalised (:meth:`agent.gbp.graph.FactorGraph.marginalise`): the messages
-they sent into the window become constant priors on ``T_WB[t-W+1]``, ``T_BS`` and
-``t_BM``. The estimate of each ``T_WB[k]`` is taken when it leaves the window (its last
-value, after the iterations of step ``k + W - 1``) and never changes afterwards; poses
-still in the window report their current estimate. ``W >= 2`` so that a factor across
-the window's edge has sent its message at least once before it is marginalised.
+exist) are marginalised. With ``window_prior="joint"`` (the default) the robot eliminates
+them from its own factors into one dense prior on ``T_WB[t-W+1]``, ``T_BS`` and ``t_BM``
+(:mod:`agent.gbp.local_marginal`), which keeps what the past says about the heading and
+the sensor's rotation together; with ``"messages"`` the messages they sent into the window
+become constant priors on each of those variables alone
+(:meth:`agent.gbp.graph.FactorGraph.marginalise`). On MR.CLAM the joint prior puts the
+sensor extrinsics where the centralised MAP does and the constant messages do not
+(``experiments/results/table2.md``). Robots sharing one graph (in process) slide together
+(:func:`slide_together`, ``defer_slide=True``): a robot's joint prior reads messages on its
+peers' factors, which its peers' sliding removes.
+
+The estimate of each ``T_WB[k]`` is taken when it leaves the window (its last value, after
+the iterations of step ``k + W - 1``) and never changes afterwards; poses still in the
+window report their current estimate. ``W >= 2`` so that a factor across the window's edge
+has sent its message at least once before it is marginalised.
 """
 
 from __future__ import annotations
@@ -43,11 +52,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent import factors as F
+from agent.factors.marginal_prior import marginal_prior_key
 from agent.gbp import keys as K
 from agent.gbp.graph import FactorGraph, IterStats, MarginaliseStats
+from agent.gbp.local_marginal import LocalMarginal, add_marginal_prior, local_marginal
 from agent.gbp.settings import GBPSettings
 from agent.gbp.spaces import R2, SE2
 from agent.robot import Obs, StartInfo, info
+
+WINDOW_PRIORS = ("messages", "joint")
+"""What a timestep leaving the window leaves behind: ``messages``, each factor's last
+message to a staying variable as a constant prior on it (:meth:`FactorGraph.marginalise`);
+``joint``, one dense prior on the robot's blanket from eliminating the timestep from the
+robot's own factors (:mod:`agent.gbp.local_marginal`)."""
 
 
 @dataclass(frozen=True)
@@ -68,12 +85,20 @@ class PlanarRobot:
         settings: GBPSettings,
         graph: FactorGraph | None = None,
         window: int | None = None,
+        window_prior: str = "joint",
+        defer_slide: bool = False,
     ) -> None:
         if window is not None and window < 2:
             raise ValueError(f"window must be >= 2 timesteps (or None: no window), got {window}")
+        if window_prior not in WINDOW_PRIORS:
+            raise ValueError(f"window_prior must be one of {WINDOW_PRIORS}, got {window_prior!r}")
         self.id = rid
         self.s = settings
         self.window = window
+        self.window_prior = window_prior
+        # robots sharing one graph slide together (:func:`slide_together`): a robot's
+        # joint prior reads its peers' messages on factors that its peers' sliding removes
+        self.defer_slide = defer_slide
         self.graph = graph if graph is not None else FactorGraph(settings)
         self.start = start
         self.t = 0
@@ -195,8 +220,15 @@ class PlanarRobot:
             for a in sorted(observed_by):
                 ek = K.edge_key(K.factor_key(K.F_RANGE_BEARING, a, t, rid), 1)
                 g.add_remote_factor_edge(R2, ek, k_wm)
-        if self.window is not None and t - self.window >= 0:
-            self.slide(t - self.window)
+        k = self.slide_due()
+        if k is not None and not self.defer_slide:
+            self.slide(k)
+
+    def slide_due(self) -> int | None:
+        """The timestep that leaves the window after this step's measurements, if any."""
+        if self.window is not None and self.t - self.window >= 0:
+            return self.t - self.window
+        return None
 
     def leaving_keys(self, k: int) -> list[int]:
         """This robot's variables of timestep ``k`` that are in the graph."""
@@ -210,10 +242,40 @@ class PlanarRobot:
 
     def slide(self, k: int) -> MarginaliseStats:
         """Record ``T_WB[k]``'s estimate and marginalise timestep ``k``."""
+        joint = self.summarise(k)
         self._exits[k] = self.graph.point(SE2, K.var_key(K.V_T_WB, self.id, k))
-        self.last_marginalise = self.graph.marginalise(self.leaving_keys(k))
+        ms = self.graph.marginalise(self.leaving_keys(k), keep_messages=joint is None)
+        self.last_marginalise = self.keep_prior(k, joint, ms)
         return self.last_marginalise
+
+    def summarise(self, k: int) -> LocalMarginal | None:
+        """The joint prior timestep ``k`` leaves (``window_prior="joint"``), else None."""
+        if self.window_prior != "joint":
+            return None
+        return local_marginal(self.graph, self.id, self.leaving_keys(k))
+
+    def keep_prior(self, k: int, m: LocalMarginal | None, ms: MarginaliseStats) -> MarginaliseStats:
+        """Add the joint prior ``m`` left by timestep ``k`` (None: nothing to add)."""
+        if m is None:
+            return ms
+        add_marginal_prior(self.graph, marginal_prior_key(self.id, k + 1), m)
+        ms.priors_new += 1
+        return ms
 
     def iterate(self, step: int, iteration: int) -> IterStats:
         """One GBP iteration on this robot's own graph (agent process)."""
         return self.graph.iterate(step, iteration)
+
+
+def slide_together(robots: list[PlanarRobot], k: int) -> MarginaliseStats:
+    """Slide robots that share one graph: every robot's prior is summarised before any
+    timestep is removed, so each reads the same messages as in its own agent process."""
+    graph = robots[0].graph
+    joint = [r.summarise(k) for r in robots]
+    for r in robots:
+        r._exits[k] = graph.point(SE2, K.var_key(K.V_T_WB, r.id, k))
+    leaving = [key for r in robots for key in r.leaving_keys(k)]
+    ms = graph.marginalise(leaving, keep_messages=all(m is None for m in joint))
+    for r, m in zip(robots, joint, strict=True):
+        r.last_marginalise = r.keep_prior(k, m, ms)
+    return ms

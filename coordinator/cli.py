@@ -297,6 +297,7 @@ def cmd_mrclam(a: argparse.Namespace) -> int:
         duration=a.duration,
         t_start=a.t_start,
         window=a.window,
+        window_prior=a.window_prior,
         calib=a.calib,
         calib_noise=a.calib_noise,
         seed=a.seed,
@@ -366,6 +367,13 @@ def main(argv: list[str] | None = None) -> int:
         "--calib", action=argparse.BooleanOptionalAction, default=True, help="auto-calibration"
     )
     pm.add_argument("--window", type=int, default=30, help="timesteps in the sliding window")
+    pm.add_argument(
+        "--window-prior",
+        choices=["joint", "messages"],
+        default="joint",
+        help="what a timestep leaving the window leaves: joint (default), one dense prior per "
+        "robot on its next pose and extrinsics; messages, per-variable constant messages",
+    )
     pm.add_argument("--dt", type=float, default=1.0, help="grid step [s]")
     pm.add_argument("--duration", type=float, default=None, help="seconds of data (default all)")
     pm.add_argument("--t-start", type=float, default=None, help="first grid time [s]")

@@ -10,7 +10,9 @@ Model (paper settings): SE(2) poses, SE(2) sensor extrinsic, R^2 marker; odometr
 grid times integrated from the velocity commands with sigma (0.05 m, 0.01 m, 5 deg) per
 1 s step; range-bearing (r, bearing) with sigma (0.08 m, 2 deg), to peers (robot to
 robot, across robots) and to landmarks (known positions, see :mod:`agent.robot_planar`);
-sliding-window GBP with a window of 30 timesteps.
+sliding-window GBP with a window of 30 timesteps, each leaving timestep eliminated into one
+dense prior per robot on its next pose and extrinsics (``window_prior="joint"``, see
+:mod:`agent.gbp.local_marginal`; ``"messages"`` keeps per-variable constant messages).
 
 What a robot is given: its start pose (the ground-truth pose at the first grid time, with
 a prior of sigma (0.01 m, 0.01 m, 1 deg)); the factory calibration, ``T_BS = I`` (the
@@ -41,7 +43,7 @@ from agent.gbp.graph import FactorGraph
 from agent.gbp.settings import GBPSettings
 from agent.lie import se2
 from agent.robot import Obs, StartInfo
-from agent.robot_planar import LandmarkObs, PlanarRobot
+from agent.robot_planar import WINDOW_PRIORS, LandmarkObs, PlanarRobot, slide_together
 from coordinator.baselines.batch_map import MapSettings, solve_graph
 from coordinator.channel import Channel, ChannelConfig
 from coordinator.datasets.mrclam import PlanarDataset, build, load_raw
@@ -60,6 +62,7 @@ class MrclamConfig:
     duration: float | None = None  # seconds of data from t_start (None: all)
     t_start: float | None = None  # None: the first time every stream is defined
     window: int = 30
+    window_prior: str = "joint"  # joint | messages (agent.robot_planar.WINDOW_PRIORS)
     calib: bool = True  # auto-calibration on (T_BS, t_BM are variables)
     calib_noise: bool = False  # perturb the sensor calibration the robots are given
     seed: int = 0
@@ -76,6 +79,11 @@ class MrclamConfig:
     def __post_init__(self) -> None:
         if self.window < 2:
             raise ValueError(f"--window: must be >= 2, got {self.window}")
+        if self.window_prior not in WINDOW_PRIORS:
+            raise ValueError(
+                f"--window-prior: must be one of {', '.join(WINDOW_PRIORS)}, "
+                f"got {self.window_prior!r}"
+            )
         if not (np.isfinite(self.range_sigma_per_m) and self.range_sigma_per_m >= 0):
             raise ValueError(
                 f"--range-sigma-per-m: must be finite and >= 0, got {self.range_sigma_per_m!r}"
@@ -167,7 +175,7 @@ class MrclamScenario:
 
     # --------------------------------------------------------------- scenario interface
     def robot_settings(self) -> dict[str, Any]:
-        return {"planar": {"window": self.cfg.window}}
+        return {"planar": {"window": self.cfg.window, "window_prior": self.cfg.window_prior}}
 
     def advance(self) -> list[Sensing]:
         self.step_index += 1
@@ -320,7 +328,15 @@ def swarm(
     sc = MrclamScenario(load(cfg) if ds is None else ds, cfg)
     graph = FactorGraph(cfg.settings)
     robots = [
-        PlanarRobot(i, start_info(sc.starts[i]), cfg.settings, graph, window=window)
+        PlanarRobot(
+            i,
+            start_info(sc.starts[i]),
+            cfg.settings,
+            graph,
+            window=window,
+            window_prior=cfg.window_prior,
+            defer_slide=cfg.window_prior == "joint",
+        )
         for i in range(sc.n)
     ]
     return sc, graph, robots
@@ -348,11 +364,19 @@ def run_inproc(
         sensing_log.append(step)
         for r in robots:
             feed(r, step[r.id])
+        k_out = robots[0].slide_due()
+        if k_out is not None and robots[0].defer_slide:
+            slide_together(robots, k_out)
+        if t > 1:
+            # as in the agents: a step's last batch is taken in at the next step's first
+            # iteration, after that step's sensing (and sliding)
+            delivered += graph.deliver_local(t - 1, iters - 1, channel.delivered)
         channel.update(sc.positions())
         for k in range(iters):
             st = graph.iterate(t, k)
             max_lambda = max(max_lambda, st.max_lambda)
-            delivered += graph.deliver_local(t, k, channel.delivered)
+            if k < iters - 1:
+                delivered += graph.deliver_local(t, k, channel.delivered)
             if progress is not None:
                 progress((t - 1) * iters + k + 1, total)
         size = graph.size()
@@ -385,6 +409,7 @@ def run_map(
     every: int = 10,
     progress: Callable[[int, int], None] | None = None,
     settings: MapSettings | None = None,
+    lag: int | None = None,
 ) -> dict[str, Any]:
     """The centralised reference: batch MAP (:mod:`coordinator.baselines.batch_map`) of the
     same factors, over the whole run at once (no window, nothing marginalised).
@@ -398,11 +423,20 @@ def run_map(
     0.1245 m, sensor rotations within 0.02 deg).
     ``settings`` default to the run's DCS kernel (``gbp.robust``, ``gbp.dcs_phi``) and
     :class:`MapSettings`' tolerances. The results schema of :func:`run_inproc`; ``map``
-    lists each solve's counters."""
+    lists each solve's counters.
+
+    ``lag = W`` makes it the centralised reference of a window of ``W`` timesteps: each
+    ``T_WB[k]`` is reported as the solve after step ``k + W`` had it (the first solve at or
+    after that step), as the window reports each pose when it leaves; nothing is
+    marginalised, so the difference from windowed GBP is the window's approximation and
+    GBP's, not the lag's."""
 
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every!r}")
+    if lag is not None and lag < 1:
+        raise ValueError(f"lag must be >= 1 (or None), got {lag!r}")
     t0 = time.perf_counter()
+    lagged: dict[int, np.ndarray] = {}  # k -> (N, 3, 3): T_WB[k] at the first solve >= k + lag
     sc, graph, robots = swarm(cfg, ds, None)
     gbp = cfg.settings
     settings = settings or MapSettings(robust=gbp.robust, dcs_phi=gbp.dcs_phi)
@@ -416,15 +450,25 @@ def run_map(
         if t % every == 0 or t == sc.steps:
             res = solve_graph(graph, settings)
             solves.append({"step": t} | asdict(res))
+            if lag is not None:
+                T_now = estimates(robots)[0]
+                for k in range(max(0, t - lag - every + 1), t - lag + 1):
+                    lagged.setdefault(k, T_now[:, k].copy())
         if progress is not None:
             progress(t, sc.steps)
     est = estimates(robots)
+    if lagged:
+        T_WB = est[0].copy()
+        for k, T in lagged.items():
+            T_WB[:, k] = T
+        est = (T_WB, est[1], est[2])
     out = results_from_estimates(
         cfg, sc, est, sc.initial(sensing_log), [], time.perf_counter() - t0, {}
     )
     out["config"]["backend"] = "inproc"
     out["config"]["solver"] = "map"
     out["config"]["map_every"] = every
+    out["config"]["map_lag"] = lag
     out["history"] = [{"step": sc.steps, "metrics": out["final"]}]
     out["map"] = solves
     return out

@@ -42,6 +42,9 @@ ROWS = [(False, False), (False, True), (True, False), (True, True)]  # (noise, a
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+LAG_EVERY = 5  # the lag MAP's solve interval: each pose reported at lag W to W + 4 steps
+
+
 def mark(b: bool) -> str:
     return "yes" if b else "no"
 
@@ -56,14 +59,19 @@ def run_rows(
     compensate: bool = False,
     range_sigma_per_m: float = 0.0,
     centralised: bool = True,
+    window_prior: str = "joint",
+    lag_every: int | None = LAG_EVERY,
 ) -> tuple[list[dict[str, Any]], int]:
     """The four rows; returns them and the number of steps. With ``centralised`` each row
-    also gets the batch MAP of the same factors over the whole run (``run_map``)."""
+    also gets the batch MAP of the same factors over the whole run (``run_map``) and, unless
+    ``lag_every`` is None, the same MAP with each pose reported ``window`` steps after it
+    was made (``run_map(lag=window)``, solved every ``lag_every`` steps)."""
     base = MrclamConfig(
         dataset=dataset,
         duration=duration,
         seed=seed,
         window=window,
+        window_prior=window_prior,
         compensate=compensate,
         range_sigma_per_m=range_sigma_per_m,
     )
@@ -122,6 +130,23 @@ def run_rows(
                     "every": m["config"]["map_every"],
                     "wall_s": m["wall_s"],
                 }
+                if lag_every is not None:
+                    task = prog.add_task(f"  centralised MAP, lag {window}", total=steps)
+                    m = run_map(
+                        cfg,
+                        ds,
+                        every=lag_every,
+                        lag=window,
+                        progress=lambda k, n, task=task: prog.update(task, completed=k),
+                    )
+                    rows[-1]["map_lag"] = {
+                        "ate_m": m["final"]["T_WB"]["ate_m"],
+                        "are_deg": m["final"]["T_WB"]["are_deg"],
+                        "T_BS_estimated_offset": m["calibration"]["estimated_offset"],
+                        "lag": window,
+                        "every": lag_every,
+                        "wall_s": m["wall_s"],
+                    }
             prog.advance(overall)
     return rows, steps
 
@@ -134,21 +159,30 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         "",
         f"Ours: {meta['dataset_name']}, {meta['steps']} steps of {meta['dt']} s "
         f"({meta['robots']} robots), window {meta['window']}, {meta['iters']} iterations per "
-        f"step, seed {meta['seed']}, in process. Estimates of each pose taken when it leaves "
-        "the window. Paper: datasets 1-4 (not available here), for reference.",
+        f"step, seed {meta['seed']}, in process, window prior "
+        f"`{meta.get('window_prior', 'messages')}`. Estimates of each pose taken when it "
+        "leaves the window. Paper: datasets 1-4 (not available here), for reference.",
         "",
         noise_model_md(meta.get("range_sigma_per_m", 0.0)),
         "",
     ]
     has_map = all("map" in r for r in rows)
+    has_lag = all("map_lag" in r for r in rows)
     if has_map:
         lines += [MAP_MD.format(every=rows[0]["map"]["every"]), ""]
+    if has_lag:
+        ml = rows[0]["map_lag"]
+        lines += [LAG_MD.format(lag=ml["lag"], every=ml["every"], last=ml["lag"] + ml["every"] - 1)]
+        lines += [""]
     lines += [
         "| Noise | Auto calib. | paper 1 | paper 2 | paper 3 | paper 4 | paper avg. "
         "| **ours ATE [m]** | ours ARE [deg] | T_BS offset given -> estimated "
         "(RMSE over robots) | wall [s] |"
-        + (" centralised MAP: ATE [m] | MAP T_BS offset |" if has_map else ""),
-        "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if has_map else ""),
+        + (" centralised MAP: ATE [m] | MAP T_BS offset |" if has_map else "")
+        + (" MAP at the window's lag: ATE [m] |" if has_lag else ""),
+        "|---|---|---|---|---|---|---|---|---|---|---|"
+        + ("---|---|" if has_map else "")
+        + ("---|" if has_lag else ""),
     ]
     for r in rows:
         p = r["paper_datasets_1_4_and_avg"]
@@ -170,6 +204,8 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
             mo = m["T_BS_estimated_offset"]
             moff = f"{mo['t_rmse_m']:.3f} m, {mo['r_rmse_deg']:.2f} deg" if r["autocalib"] else "-"
             row += f" {m['ate_m']:.4f} | {moff} |"
+        if has_lag:
+            row += f" {r['map_lag']['ate_m']:.4f} |"
         lines.append(row)
     dr = rows[0]["dead_reckoning_ate_m"]
     lines += [
@@ -206,6 +242,14 @@ MAP_MD = (
     "marginalised; solved every {every} steps as the graph grows, each solve started from "
     "the previous one). It is the estimate this model gives with all data in one place; "
     "GBP's distance from it is what the sliding window and the distribution cost."
+)
+
+LAG_MD = (
+    "MAP at the window's lag: the same centralised MAP, but each pose reported as the solve "
+    "made {lag}-{last} steps after it had it (solved every {every} steps), as the window "
+    "reports each pose when it leaves: what a window of {lag} steps could give at best if it "
+    "marginalised nothing. The auto-calibration columns compare like with like only within "
+    "one of the three estimators."
 )
 
 DATA_RANGE_NOISE = (
@@ -258,9 +302,20 @@ def main(argv: list[str] | None = None) -> int:
         "Writes table2-range<value>.md/.json instead of table2.md/.json",
     )
     p.add_argument(
+        "--window-prior",
+        choices=["messages", "joint"],
+        default="joint",
+        help="what a timestep leaving the window leaves (see agent/robot_planar.py)",
+    )
+    p.add_argument(
         "--no-map",
         action="store_true",
-        help="leave out the centralised MAP of each row (about a minute per row)",
+        help="leave out the centralised MAPs of each row (about 5 minutes per row)",
+    )
+    p.add_argument(
+        "--no-lag-map",
+        action="store_true",
+        help="leave out the MAP at the window's lag (about 4 minutes per row)",
     )
     a = p.parse_args(argv)
     if not (0.0 <= a.range_sigma_per_m < float("inf")):
@@ -285,6 +340,8 @@ def main(argv: list[str] | None = None) -> int:
         a.motion_compensation,
         a.range_sigma_per_m,
         not a.no_map,
+        a.window_prior,
+        None if a.no_lag_map else LAG_EVERY,
     )
     meta = {
         "command": "python -m experiments.table2 "
@@ -296,6 +353,7 @@ def main(argv: list[str] | None = None) -> int:
         "steps": steps,
         "dt": 1.0,
         "window": a.window,
+        "window_prior": a.window_prior,
         "iters": a.iters,
         "seed": a.seed,
         "quick": a.quick,

@@ -238,3 +238,31 @@ def test_odometry_and_prior_residuals_zero_when_consistent() -> None:
     d = rng.normal(size=(6, 6)) * 0.1
     r, _ = F.POSE_PRIOR_3D.linearise([se3.plus(X1, d)], {"Z": X1})
     np.testing.assert_allclose(r, d, atol=1e-12)  # X (-) Z with X = Z (+) d
+
+
+# ------------------------------------------------------------------ marginal prior
+@pytest.mark.parametrize(
+    "slots", [(SE2, SE2, R2), (SE2,), (SE3, SE3, R3)], ids=["SE2-SE2-R2", "SE2", "SE3-SE3-R3"]
+)
+def test_marginal_prior_jacobian_and_energy(slots) -> None:
+    """The window's dense prior: ``J`` matches finite differences (points within 1 rad of
+    the linearisation points), and at ``X = Z (+) delta`` its energy is
+    ``(delta - mu)^T R^T R (delta - mu)``."""
+    from agent.factors.marginal_prior import marginal_prior
+
+    ft = marginal_prior(slots)
+    assert ft is marginal_prior(slots) and ft.res_dim == sum(s.dim for s in slots)
+    rng = np.random.default_rng(7)
+    n, m = N, ft.res_dim
+    c = {f"Z{k}": _rand_point(rng, sp, n) for k, sp in enumerate(slots)}
+    deltas = [rng.uniform(-0.5, 0.5, size=(n, sp.dim)) for sp in slots]
+    X = [sp.retract(c[f"Z{k}"], d) for k, (sp, d) in enumerate(zip(slots, deltas, strict=True))]
+    c["R"] = rng.normal(size=(n, m, m))
+    c["mu"] = rng.normal(size=(n, m)) * 0.3
+    r, J = ft.linearise(X, c)
+    Jn = numeric_jacobian(ft, X, c)
+    err = np.abs(J - Jn).max() / max(1.0, np.abs(Jn).max())
+    assert err < FD_TOL, err
+    delta = np.concatenate(deltas, axis=-1)
+    want = np.einsum("ni,nji,njk,nk->n", delta - c["mu"], c["R"], c["R"], delta - c["mu"])
+    assert np.allclose(np.einsum("ni,ni->n", r, r), want, rtol=1e-10)

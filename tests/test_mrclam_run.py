@@ -122,12 +122,16 @@ def test_no_calib_keeps_the_given_calibration(real_path: Path) -> None:
     assert res["final"]["T_BS"] == res["initial"]["T_BS"]
 
 
-def test_zenoh_equals_in_process(real_path: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("window_prior", ["messages", "joint"])
+def test_zenoh_equals_in_process(real_path: Path, tmp_path: Path, window_prior: str) -> None:
     """Five swarm-agent processes in lockstep give the in-process estimates (to 1e-9),
-    with dropout, calibration noise and the window sliding (20 steps, window 10).
+    with dropout, calibration noise and the window sliding (20 steps, window 10), with
+    either kind of window prior (the joint one reads the peers' messages, which in process
+    live in the shared graph: the robots slide together there).
 
-    Measured: max difference 0 (bit-identical); about 35 s with the agents' start-up."""
-    cfg = short(real_path, calib_noise=True, iters=6)
+    Measured: max difference 0 (bit-identical) for both; about 35 s each with the agents'
+    start-up."""
+    cfg = short(real_path, calib_noise=True, iters=6, window_prior=window_prior)
     ref = run_inproc(cfg)
     res = run_zenoh(cfg, tmp_path)
     diff = 0.0
@@ -242,6 +246,28 @@ def test_cli_bad_settings_exit_2(tmp_path: Path, capsys) -> None:
         cli.main(["mrclam", "--dataset", str(folder), "--solver", "map", "--backend", "zenoh"]) == 2
     )
     assert "--solver map" in capsys.readouterr().err
+
+
+def test_map_with_a_lag_reports_each_pose_as_the_solve_after_k_plus_lag_had_it(
+    real_path: Path,
+) -> None:
+    """``run_map(lag=L, every=1)``: pose ``k`` is the estimate the graph had after step
+    ``k + L``, i.e. the final estimate of the same run stopped there; the last ``L`` poses
+    and the extrinsics are the final ones."""
+    lag = 4
+    cfg = MrclamConfig(dataset=real_path, duration=16.0)
+    full = run_map(cfg, every=1, lag=lag)
+    T, K = full["_estimates"][0], full["config"]["steps"]
+    assert full["config"]["map_lag"] == lag
+    plain = run_map(cfg, every=1)["_estimates"]
+    np.testing.assert_array_equal(T[:, K - lag + 1 :], plain[0][:, K - lag + 1 :])
+    np.testing.assert_array_equal(full["_estimates"][1], plain[1])
+    stopped = run_map(MrclamConfig(dataset=real_path, duration=10.0), every=1)
+    k = stopped["config"]["steps"] - lag
+    np.testing.assert_allclose(T[:, k], stopped["_estimates"][0][:, k], atol=1e-12)
+    assert np.abs(T[:, k] - plain[0][:, k]).max() > 1e-6  # later data did move it
+    with pytest.raises(ValueError, match="lag"):
+        run_map(cfg, lag=0)
 
 
 def test_cli_solver_map_writes_the_same_outputs(tmp_path: Path) -> None:

@@ -246,3 +246,72 @@ def test_marginalise_nothing_and_unknown_keys() -> None:
     assert g.marginalise([]).vars_removed == 0
     assert g.marginalise([K.var_key(K.V_T_WB, 7, 0)]).vars_removed == 0
     assert g.size() == before
+
+
+class LoopyChain(GrowingChain):
+    """:class:`GrowingChain` with one long-lived variable ``c`` (an extrinsic's stand-in)
+    tied to every ``x_t``: the loops a robot's calibration makes through its trajectory."""
+
+    def __init__(self, sp: Space, seed: int) -> None:
+        super().__init__(sp, seed)
+        self.x_true[self.c] = self.rng.normal(size=self.d)
+        self.c_added = False
+
+    c = K.var_key(K.V_T_BS, 0)
+
+    def add_step(self, g: FactorGraph, t: int) -> None:
+        if not self.c_added:
+            g.add_variable(self.sp, self.c, np.zeros(self.d))
+            self.names.append(self.c)
+            self._prior(g, self.c, 5000, 1.5)
+            self.c_added = True
+        super().add_step(g, t)
+        self._rel(g, self.x(t), self.c, 6000 + t, 0.4)
+
+
+def window_errors(prior: str, window: int = 4, steps: int = 14) -> tuple[float, float]:
+    """Grow a :class:`LoopyChain`, converge after each step, slide; the largest error of
+    the window's means and of ``c``'s mean against the dense solution of everything ever
+    added, with ``prior`` = ``messages`` (constant messages) or ``joint`` (local
+    marginal)."""
+    from agent.factors.marginal_prior import marginal_prior_key
+    from agent.gbp.local_marginal import add_marginal_prior, local_marginal
+
+    sp = R2
+    prob = LoopyChain(sp, seed=2)
+    g = FactorGraph(EXACT)
+    worst, worst_c = 0.0, 0.0
+    for t in range(steps):
+        prob.add_step(g, t)
+        if t >= window:
+            old = t - window
+            leaving = [prob.x(old), prob.y(old)]
+            if prior == "joint":
+                m = local_marginal(g, 0, leaving)
+                g.marginalise(leaving, keep_messages=False)
+                add_marginal_prior(g, marginal_prior_key(0, old + 1), m)
+            else:
+                g.marginalise(leaving)
+        in_window = [prob.c] + [
+            v for s in range(max(0, t - window + 1), t + 1) for v in (prob.x(s), prob.y(s))
+        ]
+        converge(g, sp, in_window, t, max_iters=2000)
+        mu, _ = prob.dense()
+        worst = max(worst, max(np.abs(g.point(sp, v) - mu[v]).max() for v in in_window))
+        worst_c = max(worst_c, float(np.abs(g.point(sp, prob.c) - mu[prob.c]).max()))
+    return worst, worst_c
+
+
+def test_joint_window_prior_keeps_a_loopy_graph_exact() -> None:
+    """On a linear-Gaussian graph with loops through a long-lived variable, eliminating
+    each leaving timestep into one dense prior on its blanket (the next ``x`` and ``c``)
+    is exact marginalisation, so the window's converged means (``c`` included) equal the
+    dense solution of the full problem; the per-variable constant messages drop the
+    correlation between ``x`` and ``c`` and do not.
+
+    Measured (window 4, 14 steps): joint 7.3e-13 (c 6.1e-13); messages 0.23 (c 0.23).
+    Windows 2, 3 and 6: joint at most 1.1e-12, messages 0.19-0.39."""
+    err, err_c = window_errors("joint")
+    assert err < 1e-8 and err_c < 1e-8, (err, err_c)
+    err_m, err_mc = window_errors("messages")
+    assert err_m > 1e-2 and err_mc > 1e-2, (err_m, err_mc)

@@ -402,9 +402,10 @@ class FactorGraph:
             "edges": sum(e.t.n for e in self.edges.values()),
         }
 
-    def marginalise(self, var_keys) -> MarginaliseStats:
+    def marginalise(self, var_keys, keep_messages: bool = True) -> MarginaliseStats:
         """Remove the variables ``var_keys`` (those of them in this graph), keeping what
-        they told the rest of the graph as constant priors.
+        they told the rest of the graph as constant priors (``keep_messages=False``: keep
+        nothing, the caller has summarised them, see :mod:`agent.gbp.local_marginal`).
 
         For every factor with a slot on a leaving variable (wherever that variable
         lives), each slot on a *staying* variable of this graph turns the message that
@@ -464,7 +465,7 @@ class FactorGraph:
                 e = E[idx, k]
                 dead_edges[sp.name][e] = True
                 stay = e[~out[k][idx] & (et["var"][e] >= 0) & et["f2v_in_ok"][e]]
-                for j in stay.tolist():
+                for j in stay.tolist() if keep_messages else ():
                     contrib.setdefault((sp.name, int(et["var"][j])), []).append(
                         (
                             int(et["key"][j]),
