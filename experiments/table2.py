@@ -7,7 +7,10 @@ Four in-process runs on MR.CLAM dataset 6 (the paper used datasets 1-4, which ar
 available here; dataset 6 has the same robots, arena and sensors) at the paper's settings:
 SE(2), 1 s grid, sliding window of 30 timesteps, 30 GBP iterations per step, dropout 0.3,
 DCS on, odometry sigma (0.05 m, 0.01 m, 5 deg) per step, range-bearing (0.08 m, 2 deg),
-calibration noise (0.05 m, 10 deg) per robot from the seed. Writes ``table2.md`` and
+calibration noise (0.05 m, 10 deg) per robot from the seed; each leaving timestep
+eliminated into one prior per robot (``--window-prior joint``). Each row beside the
+centralised MAP of the same factors over the whole run (``run_map``) and the same MAP with
+each pose reported at the window's lag (``run_map(lag=30)``). Writes ``table2.md`` and
 ``table2.json`` (with the command that produced them) next to the paper's numbers, in
 ``experiments/results/`` (``experiments/results/quick/`` with ``--quick``: the first 120 s).
 """

@@ -136,3 +136,53 @@ def test_restore_refuses_a_graph_of_another_structure(tmp_path: Path) -> None:
     feed(other, sensing[0][RID])
     with pytest.raises(RestoreError):
         restore(other, snapshot(original))
+
+
+def test_planar_window_checkpoint_restores_onto_a_replayed_graph() -> None:
+    """A planar robot whose window has slid (joint priors in its graph): replaying the
+    same sensing without iterating builds a graph of the same structure, and restoring
+    the checkpoint onto it gives back every column, the priors' constants included."""
+    from agent.lie import se2
+    from agent.robot import StartInfo
+    from agent.robot_planar import LandmarkObs, PlanarRobot
+
+    rng = np.random.default_rng(3)
+    start = StartInfo(
+        np.eye(3),
+        np.array([0.01, 0.01, 0.02]),
+        se2.exp(np.array([0.02, -0.01, 0.1])),
+        np.array([0.05, 0.05, 0.17]),
+        np.zeros(2),
+        np.array([0.05, 0.05]),
+    )
+    s = GBPSettings(iters_per_step=5)
+    steps = []
+    for t in range(1, 13):
+        Z = se2.exp(np.array([0.3, 0.0, 0.1]) + rng.normal(size=3) * 0.01)
+        lms = [
+            LandmarkObs(
+                7, np.array([4.0, 1.0]), np.array([3.0 + 0.1 * t, 0.2]), np.array([0.08, 0.035])
+            )
+        ]
+        steps.append((t, (Z, np.array([0.05, 0.01, 0.09])), lms))
+    live = PlanarRobot(0, start, s, window=4)
+    for t, odo, lms in steps:
+        live.sense(t, odo, [], [], landmarks=lms)
+        for k in range(s.iters_per_step):
+            live.iterate(t, k)
+    assert any(name.startswith("marginal_prior") for name in live.graph.blocks)
+    arrays = snapshot(live)
+    again = PlanarRobot(0, start, s, window=4)
+    for t, odo, lms in steps:
+        again.sense(t, odo, [], [], landmarks=lms)
+    restore(again, arrays)
+    for name, a in snapshot(again).items():
+        np.testing.assert_array_equal(a, arrays[name], err_msg=name)
+    for t in (13, 14):
+        Z = se2.exp(np.array([0.3, 0.0, 0.1]))
+        for r in (live, again):
+            r.sense(t, (Z, np.array([0.05, 0.01, 0.09])), [], [])
+            for k in range(s.iters_per_step):
+                r.iterate(t, k)
+    np.testing.assert_array_equal(live.T_WB(), again.T_WB())
+    np.testing.assert_array_equal(live.T_BS(), again.T_BS())

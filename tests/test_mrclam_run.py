@@ -304,8 +304,8 @@ def test_full_dataset_runs(full_noisy: dict[str, dict]) -> None:
     """Both runs localise (dead reckoning drifts to 2.7 m) and auto-calibration brings
     robots 1 and 2's extrinsics back near the identity.
 
-    Measured (experiments/results/table2.md): ATE 0.2185 m (off), 0.2224 m (on); robots
-    1 and 2 given 6.4 and 3.6 deg off, estimated -0.57 and +0.04 deg, within 0.06 m."""
+    Measured (experiments/results/table2.md): ATE 0.2184 m (off), 0.2223 m (on); robots
+    1 and 2 given 6.4 and 3.6 deg off, estimated -1.68 and +0.60 deg, within 0.08 m."""
     for res in full_noisy.values():
         assert res["final"]["T_WB"]["ate_m"] < 0.3
         assert res["final"]["T_WB"]["ate_m"] < 0.15 * res["initial"]["T_WB"]["ate_m"]
@@ -316,11 +316,11 @@ def test_full_dataset_runs(full_noisy: dict[str, dict]) -> None:
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=False,
-    reason="not reproduced on dataset 6 with the paper's constant range sigma: ATE 0.2224 m with "
-    "auto-calibration against 0.2185 m without; robot 4's extrinsic goes to -17 deg (see "
-    "experiments/results/table2.md; the centralised MAP of the same factors does lower it, "
-    "0.2055 -> 0.2017 m, so the sliding window is what loses it); with the range-proportional "
-    "sigma it holds (next test)",
+    reason="not reproduced on dataset 6 with the paper's constant range sigma, by any estimator "
+    "that reports a pose when it leaves a 30-step window: ATE 0.2223 m with auto-calibration "
+    "against 0.2184 m without (GBP), 0.2287 against 0.2248 m (the centralised MAP reported at "
+    "the same lag); only the whole-run MAP lowers it, 0.2055 -> 0.2017 m (see "
+    "experiments/results/table2.md); with the range-proportional sigma it holds (next tests)",
 )
 def test_full_dataset_autocalibration_lowers_the_ate(full_noisy: dict[str, dict]) -> None:
     """The paper's Table II claim: with calibration noise, auto-calibration lowers the ATE
@@ -330,6 +330,22 @@ def test_full_dataset_autocalibration_lowers_the_ate(full_noisy: dict[str, dict]
     got, given = on["calibration"]["estimated_offset"], on["calibration"]["given_offset"]
     assert got["r_rmse_deg"] < 0.5 * given["r_rmse_deg"]
     assert got["t_rmse_m"] < given["t_rmse_m"]
+
+
+@pytest.mark.slow
+def test_full_dataset_window_calibration_is_the_maps(
+    real_path: Path, full_noisy: dict[str, dict]
+) -> None:
+    """At the paper's sigmas too, the window's joint prior leaves each sensor rotation
+    where the centralised MAP of the whole run puts it (within a degree per robot; the
+    constant-message prior left robot 4 at -16.8 deg against the MAP's -8.3).
+
+    Measured (experiments/results/table2.md): largest difference 0.52 deg (robot 4, -8.85
+    against -8.33 deg)."""
+    m = run_map(MrclamConfig(dataset=real_path, calib_noise=True))
+    est = np.array(m["calibration"]["estimated_T_BS_xy_deg"])
+    got = np.array(full_noisy["on"]["calibration"]["estimated_T_BS_xy_deg"])
+    assert np.all(np.abs(got[:, 2] - est[:, 2]) < 1.0), (got[:, 2], est[:, 2])
 
 
 @pytest.fixture(scope="module")
@@ -346,41 +362,47 @@ def full_noisy_range(real_path: Path) -> dict[str, dict]:
 
 @pytest.mark.slow
 def test_full_dataset_autocalibration_with_range_sigma(full_noisy_range: dict[str, dict]) -> None:
-    """With the range-proportional sigma, auto-calibration lowers the ATE and halves the
-    extrinsics' rotation error; four of the five sensors come back within 2.5 deg.
+    """With the range-proportional sigma, auto-calibration lowers the ATE and cuts the
+    extrinsics' rotation error to under a third; four of the five sensors come back within
+    1.5 deg.
 
-    Measured (experiments/results/table2-range0.045.md): ATE 0.1516 m (off), 0.1291 m (on);
-    rotation RMSE over robots 7.20 -> 3.54 deg; robots 1, 2, 3, 5 at -0.49, +1.75, +1.45,
-    +0.29 deg, robot 4 at -7.57 deg (given +0.41)."""
+    Measured (experiments/results/table2-range0.045.md): ATE 0.1517 m (off), 0.1347 m (on);
+    rotation RMSE over robots 7.20 -> 2.18 deg; robots 1, 2, 3, 5 at -0.95, +1.32, +0.10,
+    +0.47 deg, robot 4 at -4.57 deg (given +0.41)."""
     off, on = full_noisy_range["off"], full_noisy_range["on"]
     assert on["final"]["T_WB"]["ate_m"] < 0.9 * off["final"]["T_WB"]["ate_m"]
     got, given = on["calibration"]["estimated_offset"], on["calibration"]["given_offset"]
-    assert got["r_rmse_deg"] < 0.6 * given["r_rmse_deg"]
+    assert got["r_rmse_deg"] < 0.35 * given["r_rmse_deg"]
     est = np.array(on["calibration"]["estimated_T_BS_xy_deg"])
-    assert np.all(np.abs(est[[0, 1, 2, 4], 2]) < 2.5), est[:, 2]
+    assert np.all(np.abs(est[[0, 1, 2, 4], 2]) < 1.5), est[:, 2]
 
 
 @pytest.mark.slow
 def test_full_dataset_gbp_beside_its_centralised_map(
     real_path: Path, full_noisy_range: dict[str, dict]
 ) -> None:
-    """The batch MAP of the same factors over the whole run (no window) bounds what any
-    solver of this model can reach: windowed GBP is within 5 % of its ATE. The MAP itself
-    puts robot 4's sensor 4 deg off the identity (the readings fit the identity on the true
-    poses, see the README), so that offset is the model's, not GBP's; the window doubles it.
+    """Windowed GBP against the centralised MAP of the same factors (no window, nothing
+    marginalised): reported at the window's lag, the MAP's ATE is GBP's (the window and the
+    distribution lose almost nothing); over the whole run at once it is lower (a pose's
+    estimate there uses every later reading). GBP's sensor rotations are the MAP's within
+    a degree per robot: the MAP too puts robot 4's sensor 4 deg off the identity (the
+    readings fit the identity on the true poses, see the README), so that offset is the
+    model's.
 
-    Measured: ATE 0.1246 m (MAP) against 0.1291 m (GBP); robot 4 at -4.16 deg (MAP) and
-    -7.57 deg (GBP); the other four within 1.5 deg in the MAP."""
+    Measured (experiments/results/table2-range0.045.md): ATE GBP 0.1347 m, MAP at lag
+    30-34 0.1360 m, whole-run MAP 0.1246 m; sensor rotations at most 0.41 deg from the
+    MAP's (robot 4: -4.57 against -4.16 deg)."""
     cfg = MrclamConfig(dataset=real_path, calib_noise=True, range_sigma_per_m=0.045)
     m = run_map(cfg)
+    lagged = run_map(cfg, every=5, lag=cfg.window)
     gbp = full_noisy_range["on"]
+    g_ate, l_ate = gbp["final"]["T_WB"]["ate_m"], lagged["final"]["T_WB"]["ate_m"]
     assert {s["stop"] for s in m["map"]} == {"rel_tol"}
-    assert (
-        m["final"]["T_WB"]["ate_m"]
-        < gbp["final"]["T_WB"]["ate_m"]
-        < 1.05 * m["final"]["T_WB"]["ate_m"]
-    )
+    assert abs(g_ate - l_ate) < 0.03 * l_ate
+    assert m["final"]["T_WB"]["ate_m"] < min(g_ate, l_ate)
     est = np.array(m["calibration"]["estimated_T_BS_xy_deg"])
+    got = np.array(gbp["calibration"]["estimated_T_BS_xy_deg"])
+    assert np.all(np.abs(got[:, 2] - est[:, 2]) < 1.0), (got[:, 2], est[:, 2])
     assert np.all(np.abs(est[[0, 1, 2, 4], 2]) < 1.6), est[:, 2]
     assert -5.0 < est[3, 2] < -3.0
 
