@@ -324,7 +324,8 @@ def results_from_estimates(
 def swarm(
     cfg: MrclamConfig, ds: PlanarDataset | None, window: int | None
 ) -> tuple[MrclamScenario, FactorGraph, list[PlanarRobot]]:
-    """The scenario and every robot on one shared graph (``window=None``: no window)."""
+    """The scenario and every robot on one shared graph (``window=None``: no window); the
+    robots slide together (:func:`agent.robot_planar.slide_together`)."""
     sc = MrclamScenario(load(cfg) if ds is None else ds, cfg)
     graph = FactorGraph(cfg.settings)
     robots = [
@@ -335,7 +336,7 @@ def swarm(
             graph,
             window=window,
             window_prior=cfg.window_prior,
-            defer_slide=cfg.window_prior == "joint",
+            defer_slide=True,
         )
         for i in range(sc.n)
     ]
@@ -365,7 +366,7 @@ def run_inproc(
         for r in robots:
             feed(r, step[r.id])
         k_out = robots[0].slide_due()
-        if k_out is not None and robots[0].defer_slide:
+        if k_out is not None:
             slide_together(robots, k_out)
         if t > 1:
             # as in the agents: a step's last batch is taken in at the next step's first

@@ -90,7 +90,7 @@ def local_marginal(graph, owner: int, leaving: list[int]) -> LocalMarginal | Non
     """Robot ``owner``'s prior on its blanket after eliminating ``leaving`` (see the
     module docstring); None if nothing of the robot's stays connected to them."""
     leave = np.array(sorted({int(k) for k in leaving}), dtype=np.int64)
-    layout: dict[int, tuple[Space, int, np.ndarray]] = {}  # key -> (space, row, point)
+    layout: dict[int, tuple[Space, np.ndarray]] = {}  # key -> (space, current point)
     # (order, a, b, M) with b = None for a gradient term: summed in key order at the end, so
     # that the sums do not depend on where the factors sit in the graph (one robot's graph
     # or the shared in-process one hold them in different orders)
@@ -98,28 +98,24 @@ def local_marginal(graph, owner: int, leaving: list[int]) -> LocalMarginal | Non
 
     def var(space: Space, key: int) -> None:
         if key not in layout:
-            vs = graph.vars[space.name]
-            row = vs.index[key]
-            layout[key] = (space, row, vs.t["point"][row].copy())
+            layout[key] = (space, graph.point(space, key))
 
-    def unary(space: Space, key: int, es_t, j: np.ndarray) -> None:  # noqa: ANN001
-        """The messages on edges ``j`` into variable ``key``, at its current point."""
-        j = j[es_t["f2v_in_ok"][j]]
-        if len(j) == 0:
+    def unary(space: Space, key: int, es_t, j: int) -> None:  # noqa: ANN001
+        """The message on edge ``j`` into variable ``key``, at its current point."""
+        if not es_t["f2v_in_ok"][j]:
             return
         var(space, key)
-        X = layout[key][2]
+        X = layout[key][1]
         eta, lam = transport(
             space,
-            es_t["f2v_in_pt"][j],
-            es_t["f2v_in_eta"][j],
-            es_t["f2v_in_lam"][j],
-            np.broadcast_to(X, (len(j),) + X.shape),
+            es_t["f2v_in_pt"][j : j + 1],
+            es_t["f2v_in_eta"][j : j + 1],
+            es_t["f2v_in_lam"][j : j + 1],
+            X[None],
         )
-        for n, e in enumerate(j.tolist()):
-            ek = int(es_t["key"][e])
-            terms.append(((ek, 0, 0), key, key, lam[n]))
-            terms.append(((ek, 0, 1), key, None, -eta[n]))
+        ek = int(es_t["key"][j])
+        terms.append(((ek, 0, 0), key, key, lam[0]))
+        terms.append(((ek, 0, 1), key, None, -eta[0]))
 
     s = graph.s
     for blk in graph.blocks.values():
@@ -143,14 +139,14 @@ def local_marginal(graph, owner: int, leaving: list[int]) -> LocalMarginal | Non
         # factors entering through their messages, on this robot's variables
         for k, sp in enumerate(ft.slots):
             for i in np.flatnonzero(~local & mine[k]):
-                unary(sp, int(vk[k][idx[i]]), stores[k], np.array([E[idx[i], k]]))
+                unary(sp, int(vk[k][idx[i]]), stores[k], int(E[idx[i], k]))
         li = idx[local]
         if len(li) == 0:
             continue
         for k, sp in enumerate(ft.slots):
             for key in vk[k][li].tolist():
                 var(sp, int(key))
-        X = [np.stack([layout[int(key)][2] for key in vk[k][li]]) for k in range(len(ft.slots))]
+        X = [np.stack([layout[int(key)][1] for key in vk[k][li]]) for k in range(len(ft.slots))]
         r, J = ft.linearise(X, {c: t["c_" + c][li] for c in ft.consts})
         L = t["L"][li]
         Lr = np.einsum("nij,nj->ni", L, r)
@@ -179,9 +175,10 @@ def local_marginal(graph, owner: int, leaving: list[int]) -> LocalMarginal | Non
         for jj in j.tolist():
             key = int(et["var_key"][jj])
             if keys.var_owner(key) == owner:
-                unary(graph.vars[name].space, key, et, np.array([jj]))
-    blanket = sorted(k for k in layout if k not in set(leave.tolist()))
-    gone = sorted(k for k in layout if k in set(leave.tolist()))
+                unary(graph.vars[name].space, key, et, jj)
+    leaving_set = set(leave.tolist())
+    blanket = sorted(k for k in layout if k not in leaving_set)
+    gone = sorted(k for k in layout if k in leaving_set)
     if not blanket:
         return None
     order = gone + blanket
@@ -207,7 +204,7 @@ def local_marginal(graph, owner: int, leaving: list[int]) -> LocalMarginal | Non
     return LocalMarginal(
         spaces=tuple(layout[k][0] for k in blanket),
         keys=blanket,
-        points=[layout[k][2] for k in blanket],
+        points=[layout[k][1] for k in blanket],
         eta=eta,
         lam=0.5 * (lam + lam.T),
     )
