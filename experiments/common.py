@@ -323,6 +323,7 @@ def gbp_run(
             res["per_iteration"] = [res["initial"], *hist]
     if estimates:
         _save_estimates(path, est)
+    res["git"] = git_state()
     write_results(path, _public(res))
     if bar is not None:
         bar.done()
@@ -341,7 +342,7 @@ def lm_run(
         bar.start(label or path.name)
     res = _load(path, want)
     if res is None:
-        res = _public(run_lm(cfg))
+        res = _public(run_lm(cfg)) | {"git": git_state()}
         write_results(path, res)
     if bar is not None:
         bar.done()

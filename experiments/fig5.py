@@ -78,7 +78,9 @@ def all_configs(args: Any) -> list[Any]:
 def run(args: Any, bar: C.Bar) -> dict[str, Any]:
     runs = C.out_dir(args) / "runs"
     if args.jobs > 1:
-        calls = [(C.gbp_run, (cfg, runs), {"backend": args.backend}) for cfg in all_configs(args)]
+        # seed-major, so that a sweep stopped part-way leaves whole seeds behind
+        by_seed = sorted(all_configs(args), key=lambda cfg: cfg.world.seed)
+        calls = [(C.gbp_run, (cfg, runs), {"backend": args.backend}) for cfg in by_seed]
         C.prefetch(calls, args.jobs, bar)
     left: dict[str, Any] = {"dcs": {}, "nodcs": {}}
     for robust, key in ((True, "dcs"), (False, "nodcs")):
