@@ -75,12 +75,16 @@ def all_configs(args: Any) -> list[Any]:
     return out + [radius_config(args, s, rad) for rad in args.radii for s in range(args.seeds)]
 
 
+def sweep_order(args: Any) -> list[Any]:
+    """Every run, seed by seed: a sweep stopped part-way leaves whole seeds in the cache,
+    so ``--seeds K`` for the seeds done builds the figure from it without a new run."""
+    return sorted(all_configs(args), key=lambda cfg: cfg.world.seed)
+
+
 def run(args: Any, bar: C.Bar) -> dict[str, Any]:
     runs = C.out_dir(args) / "runs"
     if args.jobs > 1:
-        # seed-major, so that a sweep stopped part-way leaves whole seeds behind
-        by_seed = sorted(all_configs(args), key=lambda cfg: cfg.world.seed)
-        calls = [(C.gbp_run, (cfg, runs), {"backend": args.backend}) for cfg in by_seed]
+        calls = [(C.gbp_run, (cfg, runs), {"backend": args.backend}) for cfg in sweep_order(args)]
         C.prefetch(calls, args.jobs, bar)
     left: dict[str, Any] = {"dcs": {}, "nodcs": {}}
     for robust, key in ((True, "dcs"), (False, "nodcs")):

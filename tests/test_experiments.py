@@ -10,7 +10,9 @@ not change a run, and the batch schedule's 100 % channel loss equals no communic
 
 from __future__ import annotations
 
+import argparse
 import json
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -114,8 +116,28 @@ def test_fig5_jobs_give_the_same_numbers(tmp_path) -> None:
 
     assert len(finals(one)) == 6  # 2 outlier fractions x DCS on/off, 2 radii
     assert finals(one) == finals(two)
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout
+    for f in (tmp_path / "two" / "runs").glob("*/results.json"):
+        assert json.loads(f.read_text())["git"]["commit"] == (head.strip() or None)
     with pytest.raises(SystemExit):
         fig5.main([*tiny, "--jobs", "0", "--out", str(tmp_path / "bad")])
+
+
+def test_fig5_sweeps_seed_by_seed() -> None:
+    """The worker sweep takes every configuration of seed 0, then of seed 1, ...: each
+    seed's runs are the same set, and together they are :func:`fig5.all_configs`."""
+    from experiments import fig5
+
+    args = argparse.Namespace(**(fig5.FULL | {"seeds": 3, "robots": 4}))
+    order = fig5.sweep_order(args)
+    per_seed = 2 * len(fig5.FULL["outliers"]) + len(fig5.FULL["radii"])
+    assert len(order) == 3 * per_seed
+    assert [c.world.seed for c in order] == [s for s in range(3) for _ in range(per_seed)]
+    keys = [fig5.C.run_key(c, "gbp") for c in order]
+    assert sorted(keys) == sorted(fig5.C.run_key(c, "gbp") for c in fig5.all_configs(args))
+    assert {k.replace("_s0_", "_") for k in keys[:per_seed]} == {
+        k.replace("_s2_", "_") for k in keys[-per_seed:]
+    }
 
 
 def test_block_gauss_seidel_reaches_lm() -> None:
