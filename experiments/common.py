@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shlex
 import subprocess
@@ -111,6 +112,14 @@ def git_state() -> dict[str, Any]:
     commit = git("rev-parse", "HEAD")
     dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
     return {"commit": commit or None, "dirty": dirty}
+
+
+@functools.cache
+def code_state() -> dict[str, Any]:
+    """:func:`git_state` when this process first asked, before its first run: the code the
+    process imported, whatever the checkout holds later (a sweep's worker processes
+    outlive commits made while they run)."""
+    return git_state()
 
 
 # ----------------------------------------------------------------------------- configs
@@ -284,6 +293,7 @@ def gbp_run(
             raise ValueError("batch and per-iteration runs need the in-process backend")
         key += f"_{backend}"
     path = runs_dir / key
+    code = code_state()
     want = cfg.to_dict()
     if batch:
         want = want | {"schedule": "batch", "batch_iters": batch_iters}
@@ -323,7 +333,7 @@ def gbp_run(
             res["per_iteration"] = [res["initial"], *hist]
     if estimates:
         _save_estimates(path, est)
-    res["git"] = git_state()
+    res["git"] = code
     write_results(path, _public(res))
     if bar is not None:
         bar.done()
@@ -337,12 +347,13 @@ def lm_run(
     from coordinator.baselines.lm import run_lm
 
     path = runs_dir / run_key(cfg, "lm")
+    code = code_state()
     want = replace(cfg, solver="lm").to_dict()
     if bar is not None:
         bar.start(label or path.name)
     res = _load(path, want)
     if res is None:
-        res = _public(run_lm(cfg)) | {"git": git_state()}
+        res = _public(run_lm(cfg)) | {"git": code}
         write_results(path, res)
     if bar is not None:
         bar.done()
