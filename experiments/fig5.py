@@ -76,9 +76,11 @@ def all_configs(args: Any) -> list[Any]:
 
 
 def sweep_order(args: Any) -> list[Any]:
-    """Every run, seed by seed: a sweep stopped part-way leaves whole seeds in the cache,
-    so ``--seeds K`` for the seeds done builds the figure from it without a new run."""
-    return sorted(all_configs(args), key=lambda cfg: cfg.world.seed)
+    """Every distinct run, seed by seed: a sweep stopped part-way leaves whole seeds in the
+    cache, so ``--seeds K`` for the seeds done builds the figure from it without a new run.
+    (The unlimited radius is the outlier-free DCS run: one run serves both panels.)"""
+    distinct = {C.run_key(cfg, "gbp"): cfg for cfg in all_configs(args)}
+    return sorted(distinct.values(), key=lambda cfg: cfg.world.seed)
 
 
 def run(args: Any, bar: C.Bar) -> dict[str, Any]:

@@ -20,8 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -32,6 +30,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from agent.gbp.settings import GBPSettings
 from coordinator.mrclam_run import MrclamConfig, default_dataset_path, load, run_inproc, run_map
+from experiments.common import command_line, git_state
 
 #: Table II of the paper: RMSE ATE [m] on MR.CLAM datasets 1-4 and their average.
 PAPER = {
@@ -347,8 +346,7 @@ def main(argv: list[str] | None = None) -> int:
         None if a.no_lag_map else LAG_EVERY,
     )
     meta = {
-        "command": "python -m experiments.table2 "
-        + " ".join(shlex.quote(x) for x in (argv if argv is not None else sys.argv[1:])),
+        "command": command_line("table2", argv),
         "dataset_name": dataset.name,
         "motion_compensation": a.motion_compensation,
         "range_sigma_per_m": a.range_sigma_per_m,
@@ -372,20 +370,6 @@ def main(argv: list[str] | None = None) -> int:
     console.print(md)
     console.print(f"wrote {out / f'{stem}.md'} and {out / f'{stem}.json'}")
     return 0
-
-
-def git_state() -> dict[str, Any]:
-    """The checkout's commit and whether tracked files differ from it."""
-
-    def git(*args: str) -> str:
-        return subprocess.run(
-            ["git", *args], cwd=RESULTS.parent.parent, capture_output=True, text=True, check=False
-        ).stdout.strip()
-
-    return {
-        "commit": git("rev-parse", "HEAD") or None,
-        "dirty": bool(git("status", "--porcelain", "-uno")),
-    }
 
 
 if __name__ == "__main__":

@@ -124,17 +124,19 @@ def test_fig5_jobs_give_the_same_numbers(tmp_path) -> None:
 
 
 def test_fig5_sweeps_seed_by_seed() -> None:
-    """The worker sweep takes every configuration of seed 0, then of seed 1, ...: each
-    seed's runs are the same set, and together they are :func:`fig5.all_configs`."""
+    """The worker sweep takes every distinct configuration of seed 0, then of seed 1, ...:
+    each seed's runs are the same set, and together they are :func:`fig5.all_configs`."""
     from experiments import fig5
 
     args = argparse.Namespace(**(fig5.FULL | {"seeds": 3, "robots": 4}))
     order = fig5.sweep_order(args)
-    per_seed = 2 * len(fig5.FULL["outliers"]) + len(fig5.FULL["radii"])
+    # 6 outlier fractions x DCS on/off and 7 radii, the unlimited one the outlier-free DCS run
+    per_seed = 2 * len(fig5.FULL["outliers"]) + len(fig5.FULL["radii"]) - 1
     assert len(order) == 3 * per_seed
     assert [c.world.seed for c in order] == [s for s in range(3) for _ in range(per_seed)]
     keys = [fig5.C.run_key(c, "gbp") for c in order]
-    assert sorted(keys) == sorted(fig5.C.run_key(c, "gbp") for c in fig5.all_configs(args))
+    assert len(set(keys)) == len(keys)
+    assert set(keys) == {fig5.C.run_key(c, "gbp") for c in fig5.all_configs(args)}
     assert {k.replace("_s0_", "_") for k in keys[:per_seed]} == {
         k.replace("_s2_", "_") for k in keys[-per_seed:]
     }
