@@ -88,6 +88,7 @@ def run(args: Any, bar: C.Bar) -> dict[str, Any]:
     if args.jobs > 1:
         calls = [(C.gbp_run, (cfg, runs), {"backend": args.backend}) for cfg in sweep_order(args)]
         C.prefetch(calls, args.jobs, bar)
+    commits: set[str] = set()
     left: dict[str, Any] = {"dcs": {}, "nodcs": {}}
     for robust, key in ((True, "dcs"), (False, "nodcs")):
         for frac in args.outliers:
@@ -101,6 +102,7 @@ def run(args: Any, bar: C.Bar) -> dict[str, Any]:
                     label=f"outliers {frac:.0%} {'DCS' if robust else 'no DCS'} seed {s}",
                 )
                 fin.append(r["final"])
+                commits.add((r.get("git") or {}).get("commit") or "unrecorded")
                 wall.append(r["wall_s"])
             left[key][f"{frac:g}"] = {
                 "final": C.aggregate(fin),
@@ -119,6 +121,7 @@ def run(args: Any, bar: C.Bar) -> dict[str, Any]:
                 label=f"radius {rlabel(rad)} seed {s}",
             )
             fin.append(r["final"])
+            commits.add((r.get("git") or {}).get("commit") or "unrecorded")
             pairs.append(r["traffic"]["pairs_ever_in_range"])
             wall.append(r["wall_s"])
         right[rlabel(rad)] = {
@@ -134,6 +137,7 @@ def run(args: Any, bar: C.Bar) -> dict[str, Any]:
         "iters": args.iters,
         "seeds": args.seeds,
         "outliers": args.outliers,
+        "run_commits": sorted(commits),
         "left": left,
         "right": right,
     }
@@ -238,6 +242,8 @@ def body_md(d: dict[str, Any], args: Any) -> str:
     lines.append(C.md_table(["radius", "pairs ever in range [%]", *cols], rows))
     walls = [x["wall_s"][0] for x in d["right"].values()]
     lines += ["", f"Mean wall time per run: {np.mean(walls):.0f} s."]
+    made = ", ".join(c[:7] for c in d.get("run_commits", []))
+    lines += ["", f"The runs were made by the code of commit(s) {made} (each run's results.json)."]
     return "\n".join(lines) + "\n"
 
 

@@ -119,6 +119,7 @@ def test_fig5_jobs_give_the_same_numbers(tmp_path) -> None:
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout
     for f in (tmp_path / "two" / "runs").glob("*/results.json"):
         assert json.loads(f.read_text())["git"]["commit"] == (head.strip() or None)
+    assert one["run_commits"] == two["run_commits"] == [head.strip() or "unrecorded"]
     with pytest.raises(SystemExit):
         fig5.main([*tiny, "--jobs", "0", "--out", str(tmp_path / "bad")])
 
