@@ -1,4 +1,4 @@
-# The issue's acceptance schedule (tests/test_compose.py): 8 robots, 16 steps.
+# The acceptance schedule (tests/test_compose.py): 8 robots, 16 steps.
 # 50 % loss on every agent for 5 steps, the swarm partitioned in two for 5 steps,
 # robot 3 killed at step 8 and restarted at step 12.
 faults:

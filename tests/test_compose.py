@@ -1,4 +1,4 @@
-"""The emulator in containers (`swarm compose-run`): the issue's acceptance run, and two sites.
+"""The emulator in containers (`swarm compose-run`): the acceptance run, and two sites.
 
 Needs a Docker Engine, `docker compose` or `docker-compose`, and a few minutes; selected on
 purpose (pyproject's default `-m` excludes them):
