@@ -83,6 +83,11 @@ def sweep_order(args: Any) -> list[Any]:
     return sorted(distinct.values(), key=lambda cfg: cfg.world.seed)
 
 
+def made_by(res: dict[str, Any]) -> str:
+    """The commit recorded in a run's results (runs cached before it was recorded: none)."""
+    return (res.get("git") or {}).get("commit") or "unrecorded"
+
+
 def run(args: Any, bar: C.Bar) -> dict[str, Any]:
     runs = C.out_dir(args) / "runs"
     if args.jobs > 1:
@@ -102,7 +107,7 @@ def run(args: Any, bar: C.Bar) -> dict[str, Any]:
                     label=f"outliers {frac:.0%} {'DCS' if robust else 'no DCS'} seed {s}",
                 )
                 fin.append(r["final"])
-                commits.add((r.get("git") or {}).get("commit") or "unrecorded")
+                commits.add(made_by(r))
                 wall.append(r["wall_s"])
             left[key][f"{frac:g}"] = {
                 "final": C.aggregate(fin),
@@ -121,7 +126,7 @@ def run(args: Any, bar: C.Bar) -> dict[str, Any]:
                 label=f"radius {rlabel(rad)} seed {s}",
             )
             fin.append(r["final"])
-            commits.add((r.get("git") or {}).get("commit") or "unrecorded")
+            commits.add(made_by(r))
             pairs.append(r["traffic"]["pairs_ever_in_range"])
             wall.append(r["wall_s"])
         right[rlabel(rad)] = {

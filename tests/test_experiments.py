@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -116,10 +115,10 @@ def test_fig5_jobs_give_the_same_numbers(tmp_path) -> None:
 
     assert len(finals(one)) == 6  # 2 outlier fractions x DCS on/off, 2 radii
     assert finals(one) == finals(two)
-    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout
+    head = fig5.C.git_state()["commit"]
     for f in (tmp_path / "two" / "runs").glob("*/results.json"):
-        assert json.loads(f.read_text())["git"]["commit"] == (head.strip() or None)
-    assert one["run_commits"] == two["run_commits"] == [head.strip() or "unrecorded"]
+        assert json.loads(f.read_text())["git"]["commit"] == head
+    assert one["run_commits"] == two["run_commits"] == [head or "unrecorded"]
     with pytest.raises(SystemExit):
         fig5.main([*tiny, "--jobs", "0", "--out", str(tmp_path / "bad")])
 
