@@ -85,7 +85,9 @@ def _block(fields: Any) -> GbpBlock | None:
 
 def gbp_batch(obj: list[Any]) -> GbpBatch | None:
     """The :class:`GbpBatch` of wire list ``obj`` if it is valid, else ``None``."""
-    if len(obj) != 7 or obj[0] != "gbp" or type(obj[1]) is not int or obj[1] != PROTOCOL_VERSION:
+    if len(obj) != 7 or type(obj[0]) is not str or obj[0] != "gbp":
+        return None  # (a non-str head, e.g. an array, would compare element-wise)
+    if type(obj[1]) is not int or obj[1] != PROTOCOL_VERSION:
         return None
     _, v, sender, receiver, step, iteration, raw_blocks = obj
     if not all(_nonneg(x) for x in (sender, receiver, step, iteration)) or sender == receiver:

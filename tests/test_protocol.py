@@ -827,6 +827,15 @@ def test_encode_gbp_batch_is_encode_of_the_model() -> None:
         )
 
 
+def test_fast_path_refuses_a_non_string_kind() -> None:
+    """An array in the kind's place is refused (hypothesis found an empty one raising from
+    an element-wise comparison)."""
+    from protocol.fast import gbp_batch
+
+    for head in (np.array([]), np.array([1.0, 2.0]), 7, None):
+        assert gbp_batch([head, PROTOCOL_VERSION, 1, 2, 3, 4, []]) is None
+
+
 @HYP
 @given(st.sampled_from(GBP_ENCODED), st.data())
 def test_fast_path_accepts_only_what_the_schema_accepts(data: bytes, draw: st.DataObject) -> None:
