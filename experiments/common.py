@@ -52,7 +52,8 @@ from coordinator.world import World, WorldConfig
 ROOT = Path(__file__).resolve().parent
 DEFAULT_OUT = ROOT / "results"
 VARS = ("T_WB", "T_BS", "t_BM")
-RUN_WALL = {"runs": 0, "seconds": 0.0}  # summed over the runs an invocation used (cached too)
+RUN_WALL = {"runs": 0, "seconds": 0.0}  # over the distinct runs an invocation used (cached too)
+_COUNTED: set[str] = set()  # the run directories already in RUN_WALL
 FIELDS = {"T_WB": ("ate_m", "are_deg"), "T_BS": ("ate_m", "are_deg"), "t_BM": ("ate_m",)}
 
 
@@ -232,12 +233,17 @@ def start() -> float:
     """Start of an invocation: resets the run counters; returns the time for
     :func:`write_outputs`."""
     RUN_WALL.update(runs=0, seconds=0.0)
+    _COUNTED.clear()
     return time.time()
 
 
-def _count(res: dict[str, Any]) -> dict[str, Any]:
-    RUN_WALL["runs"] += 1
-    RUN_WALL["seconds"] += float(res.get("wall_s") or 0.0)
+def _count(res: dict[str, Any], path: Path) -> dict[str, Any]:
+    """Adds a run to :data:`RUN_WALL` once per run directory: a run that serves two rows
+    (Fig. 5's outlier-free run is also its unlimited radius) costs its wall time once."""
+    if str(path) not in _COUNTED:
+        _COUNTED.add(str(path))
+        RUN_WALL["runs"] += 1
+        RUN_WALL["seconds"] += float(res.get("wall_s") or 0.0)
     return res
 
 
@@ -305,7 +311,7 @@ def gbp_run(
     if res is not None and (not estimates or (path / "estimates.npz").exists()):
         if bar is not None:
             bar.done(cached=True)
-        return _count(res), path
+        return _count(res, path), path
     path.mkdir(parents=True, exist_ok=True)
     if backend == "zenoh":
         from coordinator.launcher import run_emulator
@@ -337,7 +343,7 @@ def gbp_run(
     write_results(path, _public(res))
     if bar is not None:
         bar.done()
-    return _count(_public(res)), path
+    return _count(_public(res), path), path
 
 
 def lm_run(
@@ -357,7 +363,7 @@ def lm_run(
         write_results(path, res)
     if bar is not None:
         bar.done()
-    return _count(res), path
+    return _count(res, path), path
 
 
 def add_jobs_option(p: argparse.ArgumentParser) -> None:
@@ -402,7 +408,7 @@ def cached_json(path: Path, config: dict[str, Any], fn: Callable[[], dict[str, A
         res = fn() | {"config": config}
         path.mkdir(parents=True, exist_ok=True)
         (path / "results.json").write_text(json.dumps(res, indent=1))
-    return _count(res)
+    return _count(res, path)
 
 
 # ----------------------------------------------------------------------------- aggregation

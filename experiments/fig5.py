@@ -246,7 +246,7 @@ def body_md(d: dict[str, Any], args: Any) -> str:
         rows.append([k, pr] + [C.pm(x["final"][v][f], 4) for v, fs in C.FIELDS.items() for f in fs])
     lines.append(C.md_table(["radius", "pairs ever in range [%]", *cols], rows))
     walls = [x["wall_s"][0] for x in d["right"].values()]
-    lines += ["", f"Mean wall time per run: {np.mean(walls):.0f} s."]
+    lines += ["", f"Mean wall time per run of the radius sweep: {np.mean(walls):.0f} s."]
     made = ", ".join(c[:7] for c in d.get("run_commits", []))
     lines += ["", f"The runs were made by the code of commit(s) {made} (each run's results.json)."]
     return "\n".join(lines) + "\n"

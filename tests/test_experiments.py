@@ -119,6 +119,12 @@ def test_fig5_jobs_give_the_same_numbers(tmp_path) -> None:
     for f in (tmp_path / "two" / "runs").glob("*/results.json"):
         assert json.loads(f.read_text())["git"]["commit"] == head
     assert one["run_commits"] == two["run_commits"] == [head or "unrecorded"]
+    # the cost line counts each distinct run once: the unlimited radius is the outlier-free run
+    made = [json.loads(f.read_text()) for f in (tmp_path / "one" / "runs").glob("*/results.json")]
+    assert len(made) == 5
+    whole = _load(tmp_path / "one", "fig5")
+    assert whole["runs"] == 5
+    assert whole["runs_wall_s"] == pytest.approx(sum(r["wall_s"] for r in made), rel=1e-12)
     with pytest.raises(SystemExit):
         fig5.main([*tiny, "--jobs", "0", "--out", str(tmp_path / "bad")])
 
