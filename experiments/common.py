@@ -54,6 +54,7 @@ DEFAULT_OUT = ROOT / "results"
 VARS = ("T_WB", "T_BS", "t_BM")
 RUN_WALL = {"runs": 0, "seconds": 0.0}  # over the distinct runs an invocation used (cached too)
 _COUNTED: set[str] = set()  # the run directories already in RUN_WALL
+INVOCATION: dict[str, Any] = {}  # git state when the invocation started (:func:`start`)
 FIELDS = {"T_WB": ("ate_m", "are_deg"), "T_BS": ("ate_m", "are_deg"), "t_BM": ("ate_m",)}
 
 
@@ -230,10 +231,12 @@ def _load(path: Path, config: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def start() -> float:
-    """Start of an invocation: resets the run counters; returns the time for
-    :func:`write_outputs`."""
+    """Start of an invocation: resets the run counters and notes the checkout's git state
+    (what :func:`write_outputs` records: its own figure files, rewritten on the way, do not
+    make a clean checkout dirty); returns the time for :func:`write_outputs`."""
     RUN_WALL.update(runs=0, seconds=0.0)
     _COUNTED.clear()
+    INVOCATION["git"] = git_state()
     return time.time()
 
 
@@ -485,7 +488,7 @@ def write_outputs(
 ) -> tuple[Path, Path]:
     """``out/stem.md`` (title, command, body, checks) and ``out/stem.json`` (the numbers)."""
     out.mkdir(parents=True, exist_ok=True)
-    git = git_state()
+    git = INVOCATION.get("git") or git_state()
     wall = None if started is None else time.time() - started
     head = [
         f"# {title}",

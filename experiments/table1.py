@@ -301,7 +301,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = C.start()
     with C.Bar(len(args.robots) * args.seeds * 3, "Table I runs") as bar:
         per = run(args, bar)
-    git = C.git_state()
+    git = C.INVOCATION["git"]
     for row in per.values():
         row["produced_by"] = {
             "command": cmd,

@@ -129,6 +129,20 @@ def test_fig5_jobs_give_the_same_numbers(tmp_path) -> None:
         fig5.main([*tiny, "--jobs", "0", "--out", str(tmp_path / "bad")])
 
 
+def test_outputs_record_the_git_state_at_the_start(tmp_path, monkeypatch) -> None:
+    """The results' git line is the checkout as the invocation started: files the
+    invocation writes itself (a figure before its table) do not mark the code dirty."""
+    from experiments import common as C
+
+    tree = {"commit": "a" * 40, "dirty": False}
+    monkeypatch.setattr(C, "git_state", lambda: dict(tree))
+    t0 = C.start()
+    tree["dirty"] = True  # the invocation has rewritten a tracked figure
+    md, js = C.write_outputs(tmp_path, "x", "X", "python -m experiments.x", "body", {}, started=t0)
+    assert f"git {'a' * 40};" in md.read_text()
+    assert json.loads(js.read_text())["git"] == {"commit": "a" * 40, "dirty": False}
+
+
 def test_fig5_sweeps_seed_by_seed() -> None:
     """The worker sweep takes every distinct configuration of seed 0, then of seed 1, ...:
     each seed's runs are the same set, and together they are :func:`fig5.all_configs`."""
