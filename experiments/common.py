@@ -52,8 +52,7 @@ from coordinator.world import World, WorldConfig
 ROOT = Path(__file__).resolve().parent
 DEFAULT_OUT = ROOT / "results"
 VARS = ("T_WB", "T_BS", "t_BM")
-RUN_WALL = {"runs": 0, "seconds": 0.0}  # over the distinct runs an invocation used (cached too)
-_COUNTED: set[str] = set()  # the run directories already in RUN_WALL
+RUNS_USED: dict[str, float] = {}  # run directory -> wall time [s] of each run an invocation used
 INVOCATION: dict[str, Any] = {}  # git state when the invocation started (:func:`start`)
 FIELDS = {"T_WB": ("ate_m", "are_deg"), "T_BS": ("ate_m", "are_deg"), "t_BM": ("ate_m",)}
 
@@ -234,19 +233,15 @@ def start() -> float:
     """Start of an invocation: resets the run counters and notes the checkout's git state
     (what :func:`write_outputs` records: its own figure files, rewritten on the way, do not
     make a clean checkout dirty); returns the time for :func:`write_outputs`."""
-    RUN_WALL.update(runs=0, seconds=0.0)
-    _COUNTED.clear()
+    RUNS_USED.clear()
     INVOCATION["git"] = git_state()
     return time.time()
 
 
 def _count(res: dict[str, Any], path: Path) -> dict[str, Any]:
-    """Adds a run to :data:`RUN_WALL` once per run directory: a run that serves two rows
+    """Notes a run in :data:`RUNS_USED`, keyed by its directory: a run that serves two rows
     (Fig. 5's outlier-free run is also its unlimited radius) costs its wall time once."""
-    if str(path) not in _COUNTED:
-        _COUNTED.add(str(path))
-        RUN_WALL["runs"] += 1
-        RUN_WALL["seconds"] += float(res.get("wall_s") or 0.0)
+    RUNS_USED[str(path)] = float(res.get("wall_s") or 0.0)
     return res
 
 
@@ -507,7 +502,7 @@ def write_outputs(
             else ""
         ),
         "",
-        f"{RUN_WALL['runs']} runs, {RUN_WALL['seconds']:.0f} s of run wall time in total (what "
+        f"{len(RUNS_USED)} runs, {sum(RUNS_USED.values()):.0f} s of run wall time in total (what "
         "this command costs without its cache; each run timed on the machine that ran it).",
         "",
         "",
@@ -525,8 +520,8 @@ def write_outputs(
                 "git": git,
                 "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
                 "wall_s": wall,
-                "runs_wall_s": RUN_WALL["seconds"],
-                "runs": RUN_WALL["runs"],
+                "runs_wall_s": sum(RUNS_USED.values()),
+                "runs": len(RUNS_USED),
                 "checks": [c.to_dict() for c in checks],
                 "data": data,
             },
