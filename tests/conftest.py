@@ -6,13 +6,13 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_mrclam import _dataset_path
+from coordinator.mrclam_run import default_dataset_path as dataset_path
 
 
 @pytest.fixture(scope="module")
 def real_path() -> Path:
     """MR.CLAM dataset 6 (``GBP_SWARM_DATA`` or the shared data folder); skips without it."""
-    p = _dataset_path()
+    p = dataset_path()
     if not (p / "Barcodes.dat").exists():
         pytest.skip(f"MR.CLAM dataset 6 not found at {p}")
     return p

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
@@ -22,16 +21,6 @@ DATASET = "MRCLAM_Dataset6"
 
 def _wrap(a):
     return np.pi - np.mod(np.pi - np.asarray(a), 2.0 * np.pi)
-
-
-def _dataset_path() -> Path:
-    """GBP_SWARM_DATA (a data root holding mrclam/, or the dataset folder itself), else
-    the shared data folder next to the checkout."""
-    env = os.environ.get("GBP_SWARM_DATA")
-    if env:
-        p = Path(env)
-        return p if (p / "Barcodes.dat").exists() else p / "mrclam" / DATASET
-    return Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam" / DATASET
 
 
 @pytest.fixture(scope="module")

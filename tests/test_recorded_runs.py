@@ -1,0 +1,101 @@
+"""Numbers recorded before the redesign: the same commands must still give them.
+
+``tests/recorded/be6f231.json`` holds the metrics (initial, final and every step's) of a
+handful of runs made on commit be6f231: ``swarm`` command lines, and the whole-graph GBP and
+block Gauss-Seidel/SOR runs of Fig. 4 through the Python API. Each is run again here and
+compared within 1e-9 relative (the engine's arithmetic is the same; only where it is summed
+or multiplied in another order may the last bits differ).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import dataset_path
+
+RECORDED = json.loads((Path(__file__).parent / "recorded" / "be6f231.json").read_text())
+REL = 1e-9
+#: Runs that take more than a few seconds (the MR.CLAM 120 s one: about 20 s).
+SLOW = {"mrclam_120_calib_noise"}
+
+
+def assert_close(got, want, where: str = "") -> None:
+    """Every number of ``want`` (nested dicts and lists) is in ``got`` within ``REL``."""
+    if isinstance(want, dict):
+        assert set(got) == set(want), f"{where}: keys {sorted(got)} != {sorted(want)}"
+        for k in want:
+            assert_close(got[k], want[k], f"{where}.{k}")
+    elif isinstance(want, list):
+        assert len(got) == len(want), f"{where}: {len(got)} entries, recorded {len(want)}"
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            assert_close(g, w, f"{where}[{i}]")
+    elif isinstance(want, float):
+        assert math.isclose(got, want, rel_tol=REL, abs_tol=1e-15), f"{where}: {got!r} != {want!r}"
+    else:
+        assert got == want, f"{where}: {got!r} != {want!r}"
+
+
+def _cli_cases():
+    for name, rec in RECORDED["cli"].items():
+        marks = [pytest.mark.slow] if name in SLOW else []
+        yield pytest.param(name, rec, marks=marks, id=name)
+
+
+@pytest.mark.parametrize(("name", "rec"), list(_cli_cases()))
+def test_swarm_command_gives_the_recorded_metrics(name, rec, tmp_path):
+    from coordinator import cli
+
+    argv = list(rec["argv"])
+    if "{dataset}" in argv:
+        data = dataset_path()
+        if not (data / "Barcodes.dat").exists():
+            pytest.skip(f"MR.CLAM dataset 6 not found at {data}")
+        argv[argv.index("{dataset}")] = str(data)
+    assert cli.main([*argv, "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert_close(res["initial"], rec["initial"], f"{name}.initial")
+    assert_close(res["final"], rec["final"], f"{name}.final")
+    assert_close([h["metrics"] for h in res["history"]], rec["history"], f"{name}.history")
+
+
+def test_whole_graph_gbp_gives_the_recorded_metrics():
+    from coordinator.sim import run_gbp
+    from experiments.common import make_config
+
+    rec = RECORDED["python"]["gbp_batch_N6_T6_s0_40it"]
+    res = run_gbp(make_config(6, 6, 0, 30, robust=False), batch=True, batch_iters=40)
+    assert_close(res["final"], rec["final"], "final")
+    assert_close([h["metrics"] for h in res["history"]], rec["history"], "history")
+
+
+BLOCK_CASES = {
+    "gs_robot": ({"omega": 1.0}, {}),
+    "sor_robot": ({"omega": 1.5}, {}),
+    "gs_robot_linear": ({"omega": 1.0, "relinearise": False}, {}),
+    "sor_variable_linear": ({"omega": 1.5, "relinearise": False, "blocks": "variable"}, {}),
+    "gs_robot_nocalib_robust": (
+        {"omega": 1.0, "calib": False, "robust": True},
+        {"seed": 1, "calib": False, "outliers": 0.2},
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(BLOCK_CASES))
+def test_block_gauss_seidel_gives_the_recorded_metrics(name):
+    from coordinator.baselines.gauss_seidel import GSSettings, solve_block
+    from coordinator.world import World
+    from experiments.common import make_config
+
+    settings, world_kw = BLOCK_CASES[name]
+    kw = {"seed": 0, "robust": False} | world_kw
+    seed = kw.pop("seed")
+    world = World(make_config(6, 6, seed, 30, **kw).world)
+    sensing = [world.advance() for _ in range(world.steps)]
+    res = solve_block(world, sensing, 4, GSSettings(**settings))
+    rec = RECORDED["python"][name]
+    assert_close(res["history"], rec["history"], f"{name}.history")
+    assert (res["accepted"], res["rejected"]) == (rec["accepted"], rec["rejected"])
