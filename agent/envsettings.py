@@ -41,12 +41,18 @@ KNOWN = {
     "SWARM_COMM_RANGE",
     "SWARM_COMM_LOSS",
     "SWARM_PARTITIONS",
+    "SWARM_SENSOR",
     "SWARM_FAULTS",
     "SWARM_RUN_MODE",
     "SWARM_RATE",
     "SWARM_REPORT_TIMEOUT",
     "SWARM_FAULT_BACKEND",
 }
+
+
+#: Environment that keeps numpy's BLAS to one thread (set before numpy loads): one agent per
+#: process, many processes per core.
+ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class EnvError(ValueError):

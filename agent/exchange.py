@@ -17,11 +17,11 @@ import numpy as np
 
 from agent.gbp import keys
 from agent.gbp.graph import F2V, FactorGraph
-from agent.gbp.spaces import SPACES
+from agent.lie import GROUPS
 
 DIRECTION_NAMES = {0: "f2v", 1: "v2f"}
 DIRECTION_CODES = {"f2v": 0, "v2f": 1}
-_POINT_SPACES = {(4, 4): "SE3", (3, 3): "SE2", (3,): "R3", (2,): "R2"}
+_POINT_SPACES = {g.point_shape: name for name, g in GROUPS.items()}
 
 
 class Rows(Protocol):
@@ -117,7 +117,7 @@ def incoming(graph: FactorGraph, blocks: Iterable[Rows]) -> int:
     by_space: dict[str, list[Rows]] = {}
     for b in blocks:
         space = space_of_point(b.point.shape[1:])
-        if space is not None and space in SPACES and space in graph.edges:
+        if space is not None and space in graph.edges:
             by_space.setdefault(space, []).append(b)
     n = 0
     for space, bs in by_space.items():

@@ -40,9 +40,6 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-#: Environment that keeps numpy's BLAS to one thread (set before numpy loads): one agent per
-#: process, many processes per core.
-ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def available() -> bool:

@@ -36,7 +36,7 @@ import numpy as np
 
 import protocol as P
 
-FORMAT = 1
+FORMAT = 2  # 2: one robot class (its window exits), factor constants renamed
 
 
 @dataclass
@@ -90,7 +90,7 @@ def snapshot(robot: Any) -> dict[str, np.ndarray]:
     for tname, table in _tables(robot).items():
         for col in table._spec:  # noqa: SLF001 - the journal knows Table's layout
             arrays[f"{tname}/{col}"] = np.array(table[col])
-    exits = getattr(robot, "_exits", None)
+    exits = robot.exits
     if exits:
         ks = sorted(exits)
         arrays["robot/exits_k"] = np.array(ks, dtype=np.int64)
@@ -127,8 +127,8 @@ def restore(robot: Any, arrays: dict[str, np.ndarray]) -> None:
             table[col][...] = arrays[f"{tname}/{col}"]
     for es in robot.graph.edges.values():
         es.invalidate()
-    if "robot/exits_k" in arrays and hasattr(robot, "_exits"):
-        robot._exits = {  # noqa: SLF001
+    if "robot/exits_k" in arrays:
+        robot.exits = {
             int(k): T.copy()
             for k, T in zip(arrays["robot/exits_k"], arrays["robot/exits_T"], strict=True)
         }

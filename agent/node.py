@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import queue
 import signal
@@ -46,7 +45,8 @@ from agent.exchange import incoming, neighbours, outgoing  # noqa: E402
 from agent.gbp.settings import GBPSettings  # noqa: E402
 from agent.journal import Journal, JournalState, RestoreError, restore  # noqa: E402
 from agent.jsonlog import JsonLog  # noqa: E402
-from agent.robot import Obs, Robot, StartInfo  # noqa: E402
+from agent.robot import Robot  # noqa: E402
+from agent.session import RouterUnreachableError, wait_for_router, zenoh_config  # noqa: E402
 from agent.transport import (  # noqa: E402
     DelayLine,
     Inbox,
@@ -74,61 +74,6 @@ class AgentConfig:
 
     def zenoh_config(self) -> zenoh.Config:
         return zenoh_config(self.mode, self.connect, self.listen)
-
-
-class RouterUnreachableError(RuntimeError):
-    """No endpoint to connect to answered in time; the message names the setting."""
-
-
-def wait_for_router(endpoints: tuple[str, ...], timeout_s: float, setting: str) -> None:
-    """Return once one TCP endpoint of ``endpoints`` accepts a connection; raise
-    RouterUnreachableError naming ``setting`` and the endpoints after ``timeout_s``. Endpoints
-    of other protocols are not checked (Zenoh will wait for them)."""
-    where = setting if "=" in setting else f"{setting}={','.join(endpoints)!r}"
-    tcp = []
-    for ep in endpoints:
-        proto, _, addr = ep.partition("/")
-        if proto != "tcp":
-            return
-        addr = addr.split("#", 1)[0].split("?", 1)[0]
-        host, sep, port = addr.rpartition(":")
-        if not sep or not port.isdigit():
-            raise RouterUnreachableError(f"{where}: {ep!r} has no port")
-        tcp.append((host.strip("[]"), int(port)))
-    if not tcp:
-        return
-    deadline = time.monotonic() + timeout_s
-    why = ""
-    while True:
-        for host, port in tcp:
-            try:
-                with socket.create_connection((host, port), timeout=2.0):
-                    return
-            except OSError as e:
-                why = f"{host}:{port}: {e.strerror or e}"
-        if time.monotonic() >= deadline:
-            raise RouterUnreachableError(
-                f"{where}: the router cannot be reached within {timeout_s:g} s ({why})"
-            )
-        time.sleep(0.5)
-
-
-def zenoh_config(mode: str, connect: tuple[str, ...], listen: tuple[str, ...]) -> zenoh.Config:
-    """An explicit configuration: no multicast scouting, loopback or given endpoints only."""
-    if mode not in ("peer", "client", "router"):
-        raise ValueError(f"mode: must be peer, client or router, got {mode!r}")
-    cfg: dict[str, Any] = {
-        "mode": mode,
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"shared_memory": {"enabled": False}},
-    }
-    if connect:
-        cfg["connect"] = {"endpoints": list(connect), "timeout_ms": -1, "exit_on_failure": False}
-    if listen:
-        cfg["listen"] = {"endpoints": list(listen)}
-    elif mode != "client":
-        cfg["listen"] = {"endpoints": []}
-    return zenoh.Config.from_json5(json.dumps(cfg))
 
 
 def peak_rss_mb() -> float:
@@ -172,8 +117,7 @@ class Agent:
         self.cfg = cfg
         self.session = session
         self.q: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
-        self.robot: Any = None  # Robot, or PlanarRobot when the JoinReply is planar
-        self.planar = False
+        self.robot: Robot | None = None
         self.id: int | None = None
         self.log = JsonLog(None, "agent")
         self.links = LinkView()
@@ -273,28 +217,14 @@ class Agent:
         self.iters_per_step = settings.iters_per_step
         self.mode = str(control.get("mode", "lockstep"))
         self.rate_hz = float(control.get("rate_hz", 20.0))
-        start = StartInfo(
-            rep.start_pose,
-            rep.start_sigma,
-            rep.sensor_calib,
-            rep.sensor_sigma,
-            rep.marker_calib,
-            rep.marker_sigma,
+        robot = rep.settings.get("robot", {})
+        self.robot = Robot(
+            rep.robot_id,
+            rep.prior,
+            settings,
+            window=robot.get("window"),
+            window_prior=robot.get("window_prior", "joint"),
         )
-        self.planar = rep.planar
-        if rep.planar:
-            from agent.robot_planar import PlanarRobot
-
-            planar = rep.settings.get("planar", {})
-            self.robot = PlanarRobot(
-                rep.robot_id,
-                start,
-                settings,
-                window=planar.get("window"),
-                window_prior=planar.get("window_prior", "joint"),
-            )
-        else:
-            self.robot = Robot(rep.robot_id, start, settings)
         instance = str(control.get("instance", ""))
         restored = self._restore(rep, instance)
         self.pub_state = self.session.declare_publisher(
@@ -337,7 +267,7 @@ class Agent:
         for s in st.senses:
             if st.state is not None and s.step == st.state_step + 1 and not state_ok:
                 state_ok = self._restore_state(st)
-            self._sense_robot(s)
+            r.sense(s)
         if st.state is not None and st.state_step == r.t and not state_ok:
             state_ok = self._restore_state(st)
         self.journal.adopt(st)
@@ -443,24 +373,12 @@ class Agent:
             self._report(r.t, k, None, final=True)
             raise
 
-    def _sense_robot(self, s: P.Sense) -> None:
-        r = self.robot
-        odo = (s.odometry.T, s.odometry.sigma) if s.odometry is not None else None
-        obs = [Obs(o.target, o.z, o.sigma) for o in s.observations]
-        if self.planar:
-            from agent.robot_planar import LandmarkObs
-
-            lms = [LandmarkObs(o.landmark, o.xy, o.z, o.sigma) for o in s.landmarks]
-            r.sense(s.step, odo, obs, s.observed_by, landmarks=lms)
-        else:
-            r.sense(s.step, odo, obs, s.observed_by)
-
     def _apply_sense(self) -> None:
         r = self.robot
         assert r is not None
         while r.t + 1 in self._pending_sense:
             s = self._pending_sense.pop(r.t + 1)
-            self._sense_robot(s)
+            r.sense(s)
             if self.journal is not None:
                 self.journal.add_sense(s)
             self.log.event(

@@ -1,164 +1,208 @@
 """One robot's estimator: its part of the factor graph, grown from what it senses.
 
-Variables it owns (keys in :mod:`agent.gbp.keys`): ``T_WB[t]`` (base poses), ``T_BS``
-(sensor extrinsic) and ``t_BM`` (marker position) when calibrating, ``T_WS[t]`` at steps
-where it observes a peer, ``t_WM[t]`` at steps where a peer observes it.
+The same class runs in an agent process (its own graph) and in process (a graph shared by
+every robot); the engine (:mod:`agent.gbp.graph`) makes the arithmetic the same. A robot is
+spatial (SE(3) poses, R^3 marker) or planar (SE(2), R^2) as its :class:`protocol.Prior` says,
+with or without a sliding window (:mod:`agent.window`).
 
-Factors it owns: the start-pose and factory-calibration priors, odometry (eq. 9), the
-calibration factors (eq. 10) and one range-bearing factor (eq. 8) per observation, whose
-second slot is the observed robot's ``t_WM[t]``: the only variable that crosses robots.
-
-The same class runs in an agent process (own graph) and in process (a graph shared by all
-robots); see :mod:`agent.gbp.graph` for why the arithmetic is the same.
+Variables it owns (keys in :mod:`agent.gbp.keys`): ``T_WB[t]`` (base poses), ``T_BS`` (sensor
+extrinsic) and ``t_BM`` (marker position) when calibrating, ``T_WS[t]`` at steps where it
+observes something, ``t_WM[t]`` at steps where a peer observes it. Factors it owns: the
+start-pose and factory-calibration priors, odometry (eq. 9), the calibration factors
+(eq. 10), one observation factor per observed peer (eq. 8 for range-bearing), whose second
+slot is that peer's ``t_WM[t]`` (the only variable that crosses robots), and one per
+observed landmark (a known point).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from agent import factors as F
+import protocol as P
+from agent import factors
+from agent import window as W
 from agent.gbp import keys as K
+from agent.gbp.factor import information
 from agent.gbp.graph import FactorGraph, IterStats
 from agent.gbp.settings import GBPSettings
-from agent.gbp.spaces import R3, SE3
-
-
-@dataclass(frozen=True)
-class StartInfo:
-    """A robot's prior knowledge: noisy start pose and factory calibration, with sigmas."""
-
-    start_pose: np.ndarray
-    start_sigma: np.ndarray
-    sensor_calib: np.ndarray
-    sensor_sigma: np.ndarray
-    marker_calib: np.ndarray
-    marker_sigma: np.ndarray
-
-
-@dataclass(frozen=True)
-class Obs:
-    target: int
-    z: np.ndarray
-    sigma: np.ndarray
-
-
-def info(sigma: np.ndarray) -> np.ndarray:
-    """Diagonal information matrix from standard deviations."""
-    return np.diag(1.0 / np.asarray(sigma, dtype=np.float64) ** 2)
+from agent.lie import SE2, SE3, LieGroup
+from agent.window import MarginaliseStats
 
 
 class Robot:
     def __init__(
-        self, rid: int, start: StartInfo, settings: GBPSettings, graph: FactorGraph | None = None
+        self,
+        rid: int,
+        prior: P.Prior,
+        settings: GBPSettings,
+        graph: FactorGraph | None = None,
+        window: int | None = None,
+        window_prior: str = "joint",
+        defer_slide: bool = False,
     ) -> None:
+        """``defer_slide``: robots sharing one graph slide together (the caller runs
+        :func:`agent.window.slide` over all of them): a robot's joint prior reads its
+        peers' messages on factors that its peers' sliding removes."""
+        W.check(window, window_prior)
         self.id = rid
         self.s = settings
+        self.prior = prior
+        self.group: LieGroup = SE2 if prior.planar else SE3
+        self.point: LieGroup = self.group.acts_on  # type: ignore[assignment]
+        self.F = factors.for_group(self.group)
+        self.window = window
+        self.window_prior = window_prior
+        self.defer_slide = defer_slide
         self.graph = graph if graph is not None else FactorGraph(settings)
-        self.start = start
         self.t = 0
-        g = self.graph
+        self.exits: dict[int, np.ndarray] = {}  # T_WB[k] when it left the window
+        self.last_marginalise: MarginaliseStats | None = None
+        g, F = self.graph, self.F
         k0 = K.var_key(K.V_T_WB, rid, 0)
-        g.add_variable(SE3, k0, start.start_pose)
-        g.add_factor(
-            F.POSE_PRIOR_3D,
-            K.factor_key(K.F_PRIOR_POSE, rid),
-            [k0],
-            info(start.start_sigma),
-            Z=start.start_pose,
-        )
+        g.add_variable(self.group, k0, prior.start_pose)
+        L0 = information(prior.start_sigma)
+        g.add_factor(F.pose_prior, K.factor_key(K.F_PRIOR_POSE, rid), [k0], L0, Z=prior.start_pose)
         self.k_bs = K.var_key(K.V_T_BS, rid)
         self.k_bm = K.var_key(K.V_T_BM, rid)
         if settings.calib:
-            g.add_variable(SE3, self.k_bs, start.sensor_calib)
-            g.add_variable(R3, self.k_bm, start.marker_calib)
+            g.add_variable(self.group, self.k_bs, prior.sensor_calib)
+            g.add_variable(self.point, self.k_bm, prior.marker_calib)
             g.add_factor(
-                F.SENSOR_PRIOR_3D,
+                F.sensor_prior,
                 K.factor_key(K.F_PRIOR_SENSOR, rid),
                 [self.k_bs],
-                info(start.sensor_sigma),
-                Z=start.sensor_calib,
+                information(prior.sensor_sigma),
+                Z=prior.sensor_calib,
             )
             g.add_factor(
-                F.MARKER_PRIOR_3D,
+                F.marker_prior,
                 K.factor_key(K.F_PRIOR_MARKER, rid),
                 [self.k_bm],
-                info(start.marker_sigma),
-                z=start.marker_calib,
+                information(prior.marker_sigma),
+                Z=prior.marker_calib,
             )
-        self.L_calib6 = info(np.full(6, settings.calib_sigma))
-        self.L_calib3 = info(np.full(3, settings.calib_sigma))
+        self.L_sensor = information(np.full(self.group.dim, settings.calib_sigma))
+        self.L_marker = information(np.full(self.point.dim, settings.calib_sigma))
 
     # ---------------------------------------------------------------- estimates
     def T_BS(self) -> np.ndarray:
         if self.s.calib:
-            return self.graph.point(SE3, self.k_bs)
-        return self.start.sensor_calib.copy()
+            return self.graph.point(self.group, self.k_bs)
+        return self.prior.sensor_calib.copy()
 
     def t_BM(self) -> np.ndarray:
         if self.s.calib:
-            return self.graph.point(R3, self.k_bm)
-        return self.start.marker_calib.copy()
+            return self.graph.point(self.point, self.k_bm)
+        return self.prior.marker_calib.copy()
+
+    def pose(self, k: int) -> np.ndarray:
+        """The current estimate of ``T_WB[k]`` (in the graph)."""
+        return self.graph.point(self.group, K.var_key(K.V_T_WB, self.id, k))
 
     def T_WB(self) -> np.ndarray:
-        """(t+1, 4, 4) current base pose estimates."""
-        return np.stack(
-            [self.graph.point(SE3, K.var_key(K.V_T_WB, self.id, k)) for k in range(self.t + 1)]
-        )
+        """(t+1, k, k): each pose's estimate when it left the window, else its current one."""
+        return np.stack([self.exits[k] if k in self.exits else self.pose(k) for k in range(self.t + 1)])
+
+    def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.T_WB(), self.T_BS(), self.t_BM()
 
     # ---------------------------------------------------------------- sensing
-    def sense(
-        self,
-        step: int,
-        odometry: tuple[np.ndarray, np.ndarray] | None,
-        observations: list[Obs],
-        observed_by: list[int],
-    ) -> None:
-        """Grow the graph with one step's measurements (odometry ``(Z, sigma)``)."""
-        g, rid, t = self.graph, self.id, step
+    def sense(self, msg: P.Sense) -> None:
+        """Grow the graph with one step's measurements, then slide the window."""
+        g, F, rid, t = self.graph, self.F, self.id, msg.step
         if t != self.t + 1:
             raise ValueError(f"robot {rid}: step {t} after step {self.t}")
-        if odometry is None:
+        if msg.odometry is None:
             raise ValueError(f"robot {rid}: step {t} has no odometry")
+        Z = msg.odometry.T
+        if Z.shape != self.group.point_shape:
+            raise ValueError(f"odometry.T: shape {Z.shape}, robot {rid} is {self.group.name}")
         k_prev, k_wb = K.var_key(K.V_T_WB, rid, t - 1), K.var_key(K.V_T_WB, rid, t)
-        Z, sig = odometry
-        X = g.point(SE3, k_prev) @ Z
-        g.add_variable(SE3, k_wb, X)
+        X = g.point(self.group, k_prev) @ Z
+        g.add_variable(self.group, k_wb, X)
         g.add_factor(
-            F.ODOMETRY_3D, K.factor_key(K.F_ODOMETRY, rid, t), [k_prev, k_wb], info(sig), Z=Z
+            F.odometry,
+            K.factor_key(K.F_ODOMETRY, rid, t),
+            [k_prev, k_wb],
+            information(msg.odometry.sigma),
+            Z=Z,
         )
         self.t = t
-        if observations:
+        if msg.observations or msg.landmarks:
             k_ws = K.var_key(K.V_T_WS, rid, t)
-            g.add_variable(SE3, k_ws, X @ self.T_BS())
+            g.add_variable(self.group, k_ws, X @ self.T_BS())
             fk = K.factor_key(K.F_SENSOR_CALIB, rid, t)
             if self.s.calib:
-                g.add_factor(F.SENSOR_CALIB_3D, fk, [k_ws, k_wb, self.k_bs], self.L_calib6)
+                g.add_factor(F.sensor_calib, fk, [k_ws, k_wb, self.k_bs], self.L_sensor)
             else:
                 g.add_factor(
-                    F.SENSOR_CALIB_FIXED_3D, fk, [k_ws, k_wb], self.L_calib6, T_BS=self.T_BS()
+                    F.sensor_calib_fixed, fk, [k_ws, k_wb], self.L_sensor, T_BS=self.T_BS()
                 )
-            for o in sorted(observations, key=lambda o: o.target):
+            for i, o in sorted(enumerate(msg.observations), key=lambda io: io[1].target):
+                ft = self._factor(F.observes, o.model, o.z, f"observations[{i}]")
                 g.add_factor(
-                    F.RANGE_BEARING_3D,
-                    K.factor_key(K.F_RANGE_BEARING, rid, t, o.target),
+                    ft,
+                    K.factor_key(K.F_OBSERVATION, rid, t, o.target),
                     [k_ws, K.var_key(K.V_T_WM, o.target, t)],
-                    info(o.sigma),
+                    information(o.sigma),
                     z=o.z,
                 )
-        if observed_by:
+            for i, lm in sorted(enumerate(msg.landmarks), key=lambda io: io[1].landmark):
+                ft = self._factor(F.landmark, lm.model, lm.z, f"landmarks[{i}]")
+                g.add_factor(
+                    ft,
+                    K.factor_key(K.F_LANDMARK, rid, t, lm.landmark),
+                    [k_ws],
+                    information(lm.sigma),
+                    z=lm.z,
+                    m=lm.xy,
+                )
+        if msg.observed_by:
             k_wm = K.var_key(K.V_T_WM, rid, t)
             t_bm = self.t_BM()
-            g.add_variable(R3, k_wm, X[:3, :3] @ t_bm + X[:3, 3])
+            d = self.point.dim
+            g.add_variable(self.point, k_wm, X[:d, :d] @ t_bm + X[:d, d])
             fk = K.factor_key(K.F_MARKER_CALIB, rid, t)
             if self.s.calib:
-                g.add_factor(F.MARKER_CALIB_3D, fk, [k_wm, k_wb, self.k_bm], self.L_calib3)
+                g.add_factor(F.marker_calib, fk, [k_wm, k_wb, self.k_bm], self.L_marker)
             else:
-                g.add_factor(F.MARKER_CALIB_FIXED_3D, fk, [k_wm, k_wb], self.L_calib3, t_BM=t_bm)
-            for a in sorted(observed_by):
-                ek = K.edge_key(K.factor_key(K.F_RANGE_BEARING, a, t, rid), 1)
-                g.add_remote_factor_edge(R3, ek, k_wm)
+                g.add_factor(F.marker_calib_fixed, fk, [k_wm, k_wb], self.L_marker, t_BM=t_bm)
+            for a in sorted(msg.observed_by):
+                ek = K.edge_key(K.factor_key(K.F_OBSERVATION, a, t, rid), 1)
+                g.add_remote_factor_edge(self.point, ek, k_wm)
+        k = self.slide_due()
+        if k is not None and not self.defer_slide:
+            W.slide([self], k)
+
+    def _factor(self, make, name: str, z: np.ndarray, field: str):  # noqa: ANN001, ANN202
+        """The observation factor type of model ``name``, checking ``z`` against it; the
+        ValueError names ``field`` and the value."""
+        try:
+            ft = make(name)
+        except ValueError as e:
+            raise ValueError(f"{field}.model: {e}") from None
+        if z.shape != (ft.res_dim,):
+            raise ValueError(
+                f"{field}.z: {name} measures {ft.res_dim} values here, got shape {z.shape}"
+            )
+        return ft
+
+    # ---------------------------------------------------------------- window
+    def slide_due(self) -> int | None:
+        """The timestep that leaves the window after this step's measurements, if any."""
+        if self.window is not None and self.t - self.window >= 0:
+            return self.t - self.window
+        return None
+
+    def leaving_keys(self, k: int) -> list[int]:
+        """This robot's variables of timestep ``k`` that are in the graph."""
+        g, rid = self.graph, self.id
+        out = [K.var_key(K.V_T_WB, rid, k)]
+        if g.has_variable(self.group, K.var_key(K.V_T_WS, rid, k)):
+            out.append(K.var_key(K.V_T_WS, rid, k))
+        if g.has_variable(self.point, K.var_key(K.V_T_WM, rid, k)):
+            out.append(K.var_key(K.V_T_WM, rid, k))
+        return out
 
     def iterate(self, step: int, iteration: int) -> IterStats:
         """One GBP iteration on this robot's own graph (agent process)."""

@@ -1,6 +1,6 @@
 """Compile and cache the estimator's kernels once (run at install and image build).
 
-Calls every numba kernel of :mod:`agent.gbp.kernels` on tiny inputs, once per signature
+Calls every numba kernel of :mod:`agent.kernels` on tiny inputs, once per signature
 the engine uses (``cache=True`` writes them to numba's cache, ``NUMBA_CACHE_DIR`` if set),
 so that no process of a run pays the compile time.
 """
@@ -21,40 +21,40 @@ def main(quiet: bool = False) -> None:
         return
     t0 = time.perf_counter()
     from agent.gbp import gaussian as g
-    from agent.gbp import kernels
-    from agent.gbp.spaces import SPACES
+    from agent.kernels import lie, rng
+    from agent.lie import GROUPS
 
-    rng = np.random.default_rng(0)
+    rs = np.random.default_rng(0)
     n = 2
 
     def spd(D: int) -> np.ndarray:
-        A = rng.normal(size=(n, D, D))
+        A = rs.normal(size=(n, D, D))
         return A @ np.swapaxes(A, -1, -2) + np.eye(D)
 
-    for sp in SPACES.values():
+    for sp in GROUPS.values():
         d = sp.dim
         P = sp.identity(n)
-        X = sp.retract(P, 0.1 * rng.normal(size=(n, d)))
-        lam, eta = spd(d), rng.normal(size=(n, d))
+        X = sp.plus(P, 0.1 * rs.normal(size=(n, d)))
+        lam, eta = spd(d), rs.normal(size=(n, d))
         g.transport(sp, P, eta, lam, X)
-        step = 0.1 * rng.normal(size=(n, d))
+        step = 0.1 * rs.normal(size=(n, d))
         B = np.ascontiguousarray(sp.jr_inv(step))
         g.transport_by_step(sp, eta, lam, B, step)
         g.transport_by_step(sp, eta, lam, B, step, seg=np.arange(n))
         g.solve(lam, eta)
         if not sp.euclidean:
-            kernels.jr_inv(d, step)
-            kernels.minus(d, X, P)
-            kernels.plus(P, step)
+            lie.jr_inv(d, step)
+            lie.minus(d, X, P)
+            lie.plus(P, step)
     # factors: 1..3 slots of dims 2, 3 and 6, residuals of 2..6
     for dims in ((3,), (6, 3), (6, 6), (3, 2), (6, 6, 6), (3, 6, 3), (3, 3, 3)):
         offs = np.cumsum((0,) + dims)
         D, m = int(offs[-1]), min(dims)
-        J = rng.normal(size=(n, m, D))
+        J = rs.normal(size=(n, m, D))
         L = spd(m)
-        Lr = rng.normal(size=(n, m))
+        Lr = rs.normal(size=(n, m))
         in_lam = [spd(d) for d in dims]
-        in_eta = [rng.normal(size=(n, d)) for d in dims]
+        in_eta = [rs.normal(size=(n, d)) for d in dims]
         lam_j, eta_j = g.factor_joint(J, L, Lr, np.ones(n), np.ones(n), in_lam, in_eta, offs)
         g.factor_messages(lam_j, eta_j, in_lam, in_eta, offs)
         if len(dims) > 1:
@@ -64,10 +64,10 @@ def main(quiet: bool = False) -> None:
     for m in (2, 3):
         for robust in (False, True):
             g.energy_regulariser(
-                spd(m), rng.normal(size=(n, m)), np.zeros(n), np.ones(n), GBPSettings(), robust
+                spd(m), rs.normal(size=(n, m)), np.zeros(n), np.ones(n), GBPSettings(), robust
             )
-    kernels.uniform(0, np.arange(3, dtype=np.int64), 1, 2, 3)
-    kernels.uniform_edges(0, np.arange(3, dtype=np.int64), 1, 2, 3)
+    rng.uniform(0, np.arange(3, dtype=np.int64), 1, 2, 3)
+    rng.uniform_edges(0, np.arange(3, dtype=np.int64), 1, 2, 3)
     _done = True
     if not quiet:
         print(f"gbp-swarm: kernels ready ({time.perf_counter() - t0:.1f} s)")

@@ -44,10 +44,10 @@ from rich.progress import (
 )
 
 from agent.gbp.settings import GBPSettings
-from coordinator.channel import Channel, ChannelConfig
-from coordinator.report import write_results
-from coordinator.sim import RunConfig
-from coordinator.world import World, WorldConfig
+from coordinator.runs.config import RunConfig
+from coordinator.runs.result import write_json
+from coordinator.world.channel import Channel, ChannelConfig
+from coordinator.world.simulated import World, WorldConfig
 
 ROOT = Path(__file__).resolve().parent
 DEFAULT_OUT = ROOT / "results"
@@ -55,6 +55,9 @@ VARS = ("T_WB", "T_BS", "t_BM")
 RUNS_USED: dict[str, float] = {}  # run directory -> wall time [s] of each run an invocation used
 INVOCATION: dict[str, Any] = {}  # git state when the invocation started (:func:`start`)
 FIELDS = {"T_WB": ("ate_m", "are_deg"), "T_BS": ("ate_m", "are_deg"), "t_BM": ("ate_m",)}
+#: Fields a run's config gained after runs in the cache were made, with the value those runs
+#: had: a cached config without them is the same config.
+LATER_FIELDS: dict[str, Any] = {"sensor": "range-bearing"}
 
 
 # ----------------------------------------------------------------------------- command line
@@ -214,10 +217,6 @@ class Bar:
 
 
 # ----------------------------------------------------------------------------- runs + cache
-def _public(res: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in res.items() if not k.startswith("_")}
-
-
 def _load(path: Path, config: dict[str, Any]) -> dict[str, Any] | None:
     f = path / "results.json"
     if not f.exists():
@@ -226,7 +225,10 @@ def _load(path: Path, config: dict[str, Any]) -> dict[str, Any] | None:
         res = json.loads(f.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    return res if res.get("config") == config else None
+    stored = res.get("config")
+    if isinstance(stored, dict):
+        stored = {k: v for k, v in LATER_FIELDS.items() if k in config} | stored
+    return res if stored == config else None
 
 
 def start() -> float:
@@ -311,37 +313,36 @@ def gbp_run(
             bar.done(cached=True)
         return _count(res, path), path
     path.mkdir(parents=True, exist_ok=True)
+    hist: list[dict[str, Any]] = []
     if backend == "zenoh":
-        from coordinator.launcher import run_emulator
+        from coordinator.runtime.launcher import run_emulator
 
-        res = run_emulator(cfg, path / "emulator", progress=bar.emulator if bar else None)
-        z = np.load(path / "emulator" / "estimates.npz")
-        est = tuple(np.stack([z[f"{k}_{r}"] for r in range(cfg.world.robots)]) for k in VARS)
-        res["traffic"]["pairs_ever_in_range"] = pairs_ever_in_range(
+        run = run_emulator(cfg, path / "emulator", progress=bar.emulator if bar else None)
+        run.traffic["pairs_ever_in_range"] = pairs_ever_in_range(
             cfg.world, cfg.channel.comm_range
         )
     else:
-        from coordinator.sim import run_gbp
+        from coordinator.runs.inproc import run_gbp
 
-        hist: list[dict[str, Any]] = []
         cb = (lambda info: hist.append(info.metrics())) if per_iteration else None
-        res = run_gbp(
+        run = run_gbp(
             cfg,
             progress=bar.iteration if bar else None,
             on_iteration=cb,
             batch=batch,
             batch_iters=batch_iters,
         )
-        est = res["_estimates"]
-        if per_iteration:
-            res["per_iteration"] = [res["initial"], *hist]
+    res = run.to_json()
+    if per_iteration:
+        res["per_iteration"] = [res["initial"], *hist]
     if estimates:
-        _save_estimates(path, est)
+        assert run.estimates is not None, "a robot reported no estimates"
+        _save_estimates(path, run.estimates)
     res["git"] = code
-    write_results(path, _public(res))
+    write_json(path / "results.json", res)
     if bar is not None:
         bar.done()
-    return _count(_public(res), path), path
+    return _count(res, path), path
 
 
 def lm_run(
@@ -357,8 +358,8 @@ def lm_run(
         bar.start(label or path.name)
     res = _load(path, want)
     if res is None:
-        res = _public(run_lm(cfg)) | {"git": code}
-        write_results(path, res)
+        res = run_lm(cfg).to_json() | {"git": code}
+        write_json(path / "results.json", res)
     if bar is not None:
         bar.done()
     return _count(res, path), path

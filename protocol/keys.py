@@ -33,6 +33,7 @@ __all__ = [
     "ROOT",
     "alive_key",
     "alive_wildcard",
+    "build",
     "ctl_key",
     "ctl_wildcard",
     "fault_key",
@@ -163,6 +164,31 @@ def alive_key(run: str, rid: int) -> str:
 def alive_wildcard(run: str) -> str:
     """``swarm/<run>/alive/*``: every robot's liveliness token."""
     return f"{_prefix(run)}/alive/*"
+
+
+def build(
+    kind: KeyKind,
+    run: str,
+    robot: int | None = None,
+    sender: int | None = None,
+    topic: str | None = None,
+) -> str:
+    """The concrete key of ``kind`` (what :func:`parse` reads back)."""
+    if kind == "join":
+        return join_key(run)
+    if kind == "fault":
+        return fault_key(run)
+    if kind == "ctl":
+        return ctl_key(run, topic or "")
+    if kind == "sense":
+        return sense_key(run, robot)  # type: ignore[arg-type]
+    if kind == "gbp":
+        return gbp_key(run, robot, sender)  # type: ignore[arg-type]
+    if kind == "state":
+        return state_key(run, robot)  # type: ignore[arg-type]
+    if kind == "alive":
+        return alive_key(run, robot)  # type: ignore[arg-type]
+    raise KeyExprError(f"kind: unknown key kind {kind!r}")
 
 
 def _parse_id(chunk: str, key: str, what: str) -> int:

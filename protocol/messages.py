@@ -12,12 +12,17 @@ the two. Equality (``==``) compares arrays bit-exactly.
 On the wire (see :mod:`protocol.codec`) a model is the list of its field values in
 :func:`wire_fields` order; the validation context ``{"wire": True}`` makes models accept
 exactly that list and nothing else.
+
+Each top-level message declares the key it travels on (:class:`MessageBase`'s ``key``,
+``key_robot`` and ``key_sender``); :mod:`protocol.routing` builds and checks keys from these
+declarations alone, and :data:`MESSAGE_TYPES` and :data:`Message` are derived from the
+subclasses, so a new message is one class here (and its export in ``protocol``).
 """
 
 from __future__ import annotations
 
 from functools import cache
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal, Union
 
 import numpy as np
 from pydantic import (
@@ -66,6 +71,7 @@ __all__ = [
     "MessageBase",
     "Observation",
     "Odometry",
+    "Prior",
     "Sense",
     "StateReport",
     "Step",
@@ -185,7 +191,14 @@ class WireModel(BaseModel):
 
 
 class MessageBase(WireModel):
-    """Base of the top-level messages: carries the protocol version ``v``."""
+    """Base of the top-level messages: carries the protocol version ``v`` and declares its
+    key: ``key`` is the key kind of :mod:`protocol.keys` (for ``ctl`` keys the topic is the
+    message's ``kind``), ``key_robot`` the field that must equal the key's robot and
+    ``key_sender`` the field that must equal the key's sender (None: the key has none)."""
+
+    key: ClassVar[str]
+    key_robot: ClassVar[str | None] = None
+    key_sender: ClassVar[str | None] = None
 
     v: _Int = PROTOCOL_VERSION
 
@@ -207,6 +220,7 @@ class JoinRequest(MessageBase):
     asks for an SE(2) run. ``hostname`` is the container id under docker.
     """
 
+    key = "join"
     kind: Literal["join_request"] = "join_request"
     hostname: Str
     pid: NonNeg
@@ -215,35 +229,26 @@ class JoinRequest(MessageBase):
     resume_step: NonNeg | None = None
 
 
-class JoinReply(MessageBase):
-    """Coordinator to agent (reply on ``ctl/join``): the robot's id and its prior knowledge.
+class Prior(WireModel):
+    """What a robot knows when it starts: its noisy start pose and the factory calibration of
+    its sensor and marker, each with the standard deviations of its tangent. Poses are
+    (4, 4) with (6,) sigmas and points (3,) with (3,) sigmas, or all planar: (3, 3), (3,),
+    (2,), (2,)."""
 
-    Poses are (4, 4) with (6,) sigmas, points (3,) with (3,) sigmas; or all planar: (3, 3),
-    (3,), (2,), (2,). ``settings`` are the GBP settings as a plain dict.
-    """
-
-    kind: Literal["join_reply"] = "join_reply"
-    run: RunName
-    robot_id: NonNeg
-    n_robots: Annotated[NonNeg, Field(ge=1)]
-    seed: Seed
     start_pose: Pose
     start_sigma: PoseSigma
     sensor_calib: Pose
     sensor_sigma: PoseSigma
     marker_calib: Marker
     marker_sigma: PointSigma
-    settings: PlainDict = Field(default_factory=dict)
 
     @property
     def planar(self) -> bool:
-        """True for an SE(2) run."""
+        """True for an SE(2) robot."""
         return self.start_pose.shape == (3, 3)
 
     @model_validator(mode="after")
-    def _check(self) -> JoinReply:
-        if self.robot_id >= self.n_robots:
-            raise ValueError(f"robot_id {self.robot_id} is not below n_robots {self.n_robots}")
+    def _check(self) -> Prior:
         dims = {
             "start_pose": (self.start_pose, (3, 3)),
             "start_sigma": (self.start_sigma, (3,)),
@@ -259,9 +264,30 @@ class JoinReply(MessageBase):
         return self
 
 
+class JoinReply(MessageBase):
+    """Coordinator to agent (reply on ``ctl/join``): the robot's id, its prior knowledge and
+    the run's settings (a plain dict: ``gbp``, ``control``, ``robot``)."""
+
+    key = "join"
+    kind: Literal["join_reply"] = "join_reply"
+    run: RunName
+    robot_id: NonNeg
+    n_robots: Annotated[NonNeg, Field(ge=1)]
+    seed: Seed
+    prior: Prior
+    settings: PlainDict = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _check(self) -> JoinReply:
+        if self.robot_id >= self.n_robots:
+            raise ValueError(f"robot_id {self.robot_id} is not below n_robots {self.n_robots}")
+        return self
+
+
 class Step(MessageBase):
     """Coordinator to everyone (``ctl/step``): the world moved to step ``step``."""
 
+    key = "ctl"
     kind: Literal["step"] = "step"
     step: NonNeg
 
@@ -290,6 +316,7 @@ class Iterate(MessageBase):
     Build one with :meth:`of`.
     """
 
+    key = "ctl"
     kind: Literal["iterate"] = "iterate"
     step: NonNeg
     iteration: NonNeg
@@ -353,6 +380,7 @@ class Iterate(MessageBase):
 class Stop(MessageBase):
     """Coordinator to everyone (``ctl/stop``): the run is over."""
 
+    key = "ctl"
     kind: Literal["stop"] = "stop"
     reason: Str
 
@@ -370,30 +398,51 @@ class Odometry(WireModel):
         return self
 
 
+#: A measurement model's name (``agent.measurements``): lower case words joined by "-".
+ModelName = Annotated[str, Strict(), Field(pattern=r"^[a-z][a-z0-9]*(-[a-z0-9]+)*$")]
+#: A measurement and its standard deviations: 1 to 6 values.
+Measurement = Annotated[np.ndarray, ArraySpec("Measurement", ((None,),))]
+MeasurementSigma = Annotated[np.ndarray, ArraySpec("MeasurementSigma", ((None,),), positive=True)]
+
+
+def _measurement(z: np.ndarray, sigma: np.ndarray) -> None:
+    if not 1 <= len(z) <= 6:
+        raise ValueError(f"z has {len(z)} values (1 to 6)")
+    if z.shape != sigma.shape:
+        raise ValueError(f"z {z.shape} and sigma {sigma.shape} differ in shape")
+
+
 class Observation(WireModel):
-    """Range-bearing measurement ``z`` of robot ``target``'s marker: (r, azimuth, elevation)
-    or, planar, (r, bearing); ``sigma`` has the shape of ``z``."""
+    """Measurement ``z`` of robot ``target``'s marker by this robot's sensor, with the
+    measurement model ``model`` (``range-bearing``: (r, azimuth, elevation), or planar
+    (r, bearing); ``range-only``: (r,)); ``sigma`` has the shape of ``z``."""
 
     target: NonNeg
-    z: Marker
-    sigma: PointSigma
+    z: Measurement
+    sigma: MeasurementSigma
+    model: ModelName = "range-bearing"
 
     @model_validator(mode="after")
     def _check(self) -> Observation:
-        if self.z.shape != self.sigma.shape:
-            raise ValueError(f"z {self.z.shape} and sigma {self.sigma.shape} differ in shape")
+        _measurement(self.z, self.sigma)
         return self
 
 
 class LandmarkObservation(WireModel):
-    """Planar range-bearing measurement ``z`` = (r, bearing) of landmark ``landmark``, whose
-    world position ``xy`` the robot takes as known (real data: the landmarks' surveyed
-    positions); ``sigma`` (2,)."""
+    """Planar measurement ``z`` of landmark ``landmark``, whose world position ``xy`` the
+    robot takes as known (real data: the landmarks' surveyed positions), with the model
+    ``model`` (as :class:`Observation`)."""
 
     landmark: NonNeg
     xy: Vec2
-    z: Vec2
-    sigma: Annotated[np.ndarray, ArraySpec("LandmarkSigma", ((2,),), positive=True)]
+    z: Measurement
+    sigma: MeasurementSigma
+    model: ModelName = "range-bearing"
+
+    @model_validator(mode="after")
+    def _check(self) -> LandmarkObservation:
+        _measurement(self.z, self.sigma)
+        return self
 
 
 class Sense(MessageBase):
@@ -404,6 +453,8 @@ class Sense(MessageBase):
     (planar runs only) its observations of known landmarks, at most one per landmark.
     """
 
+    key = "sense"
+    key_robot = "robot"
     kind: Literal["sense"] = "sense"
     robot: NonNeg
     step: NonNeg
@@ -419,13 +470,8 @@ class Sense(MessageBase):
         targets = [o.target for o in self.observations]
         if self.robot in targets or self.robot in self.observed_by:
             raise ValueError(f"robot {self.robot} cannot observe itself")
-        planar = {o.z.shape == (2,) for o in self.observations}
-        if self.landmarks:
-            planar.add(True)
-        if self.odometry is not None:
-            planar.add(self.odometry.T.shape == (3, 3))
-        if len(planar) > 1:
-            raise ValueError("mixes planar and 3-D odometry/observations")
+        if self.landmarks and self.odometry is not None and self.odometry.T.shape != (3, 3):
+            raise ValueError("landmarks: planar runs only, but the odometry is 3-D")
         return self
 
 
@@ -503,6 +549,9 @@ class GbpBatch(MessageBase):
     GBP messages of one iteration in blocks of one variable space each, possibly none (an
     empty batch still says "done"). At most one message per (edge, direction) in the batch."""
 
+    key = "gbp"
+    key_robot = "receiver"
+    key_sender = "sender"
     kind: Literal["gbp"] = "gbp"
     sender: NonNeg
     receiver: NonNeg
@@ -558,6 +607,9 @@ class StateReport(MessageBase):
     """Robot to coordinator (``robot/<id>/state``): iteration report, with estimates when
     asked for (``T_WB`` (T+1, 4, 4), ``T_BS`` (4, 4), ``t_BM`` (3,), or planar)."""
 
+    key = "state"
+    key_robot = "robot"
+    key_sender = "robot"
     kind: Literal["state"] = "state"
     robot: NonNeg
     step: NonNeg
@@ -601,6 +653,7 @@ class LinkState(MessageBase):
     delays.
     """
 
+    key = "ctl"
     kind: Literal["links"] = "links"
     step: NonNeg
     up: list[Reach] | None = None
@@ -629,6 +682,9 @@ class LinkState(MessageBase):
 class Bye(MessageBase):
     """Robot to coordinator (``robot/<id>/state``): leaving the run."""
 
+    key = "state"
+    key_robot = "robot"
+    key_sender = "robot"
     kind: Literal["bye"] = "bye"
     robot: NonNeg
     reason: Str
@@ -640,6 +696,7 @@ class FaultRequest(MessageBase):
     ``{"kill": 3}`` or ``{"loss": 50, "for": 5, "robots": [1, 2]}``; without ``at`` it is
     applied at the next step."""
 
+    key = "fault"
     kind: Literal["fault_request"] = "fault_request"
     spec: PlainDict
     requester: Str = ""
@@ -649,46 +706,20 @@ class FaultReply(MessageBase):
     """Coordinator's answer to a :class:`FaultRequest`: ``ok`` and the step it will be
     applied at, or the reason it was refused (naming the field and value)."""
 
+    key = "fault"
     kind: Literal["fault_reply"] = "fault_reply"
     ok: Bool
     step: NonNeg | None = None
     message: Str = ""
 
 
-Message = Annotated[
-    JoinRequest
-    | JoinReply
-    | Step
-    | Iterate
-    | Stop
-    | Sense
-    | GbpBatch
-    | StateReport
-    | LinkState
-    | Bye
-    | FaultRequest
-    | FaultReply,
-    Field(discriminator="kind"),
-]
-
-#: ``kind`` -> message class.
+#: ``kind`` -> message class: every subclass of :class:`MessageBase` above.
 MESSAGE_TYPES: dict[str, type[MessageBase]] = {
-    cls.model_fields["kind"].default: cls
-    for cls in (
-        JoinRequest,
-        JoinReply,
-        Step,
-        Iterate,
-        Stop,
-        Sense,
-        GbpBatch,
-        StateReport,
-        LinkState,
-        Bye,
-        FaultRequest,
-        FaultReply,
-    )
+    cls.model_fields["kind"].default: cls for cls in MessageBase.__subclasses__()
 }
+
+#: Any message, discriminated by ``kind``.
+Message = Annotated[Union[tuple(MESSAGE_TYPES.values())], Field(discriminator="kind")]  # noqa: UP007
 
 #: Validates a dict (e.g. a JSON log line) into whichever message its ``kind`` names.
 message_adapter: TypeAdapter[Message] = TypeAdapter(Message)

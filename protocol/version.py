@@ -5,4 +5,6 @@ any change to a message's fields, their order (the wire format is positional), t
 meaning, or to the codec.
 """
 
-PROTOCOL_VERSION = 4  # 2: Sense.landmarks; 3: LinkState.impair, faults; 4: GbpBlock stacks
+PROTOCOL_VERSION = 5
+# 2: Sense.landmarks; 3: LinkState.impair, faults; 4: GbpBlock stacks;
+# 5: JoinReply.prior, Observation.model and measurements of any length

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.mrclam_run import default_dataset_path as dataset_path
+from coordinator.world.mrclam import default_dataset_path as dataset_path
 
 
 @pytest.fixture(scope="module")

@@ -63,22 +63,22 @@ def test_swarm_command_gives_the_recorded_metrics(name, rec, tmp_path):
 
 
 def test_whole_graph_gbp_gives_the_recorded_metrics():
-    from coordinator.sim import run_gbp
+    from coordinator.runs.inproc import run_gbp
     from experiments.common import make_config
 
     rec = RECORDED["python"]["gbp_batch_N6_T6_s0_40it"]
     res = run_gbp(make_config(6, 6, 0, 30, robust=False), batch=True, batch_iters=40)
-    assert_close(res["final"], rec["final"], "final")
-    assert_close([h["metrics"] for h in res["history"]], rec["history"], "history")
+    assert_close(res.final, rec["final"], "final")
+    assert_close([h["metrics"] for h in res.history], rec["history"], "history")
 
 
-BLOCK_CASES = {
+BLOCK_CASES = {  # name: (GSSettings, make_config's seed and options)
     "gs_robot": ({"omega": 1.0}, {}),
     "sor_robot": ({"omega": 1.5}, {}),
     "gs_robot_linear": ({"omega": 1.0, "relinearise": False}, {}),
     "sor_variable_linear": ({"omega": 1.5, "relinearise": False, "blocks": "variable"}, {}),
     "gs_robot_nocalib_robust": (
-        {"omega": 1.0, "calib": False, "robust": True},
+        {"omega": 1.0, "robust": True},
         {"seed": 1, "calib": False, "outliers": 0.2},
     ),
 }
@@ -87,15 +87,15 @@ BLOCK_CASES = {
 @pytest.mark.parametrize("name", list(BLOCK_CASES))
 def test_block_gauss_seidel_gives_the_recorded_metrics(name):
     from coordinator.baselines.gauss_seidel import GSSettings, solve_block
-    from coordinator.world import World
+    from coordinator.runs.inproc import Swarm
+    from coordinator.world.simulated import World
     from experiments.common import make_config
 
-    settings, world_kw = BLOCK_CASES[name]
-    kw = {"seed": 0, "robust": False} | world_kw
-    seed = kw.pop("seed")
-    world = World(make_config(6, 6, seed, 30, **kw).world)
-    sensing = [world.advance() for _ in range(world.steps)]
-    res = solve_block(world, sensing, 4, GSSettings(**settings))
+    settings, kw = BLOCK_CASES[name]
+    kw = {"seed": 0, "robust": False} | kw
+    cfg = make_config(6, 6, kw.pop("seed"), 30, **kw)
+    swarm = Swarm.of(World(cfg.world), cfg.gbp).sense_all()
+    res = solve_block(swarm, 4, GSSettings(**settings))
     rec = RECORDED["python"][name]
     assert_close(res["history"], rec["history"], f"{name}.history")
     assert (res["accepted"], res["rejected"]) == (rec["accepted"], rec["rejected"])

@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.factors.base import FactorType
 from agent.gbp import keys
-from agent.gbp.spaces import Space
+from agent.gbp.factor import FactorType
+from agent.lie import LieGroup
 
 MARGINAL_PRIOR_AUX = 0x100
 """``aux`` of a marginal prior's factor key (the per-variable constant messages use the
@@ -38,7 +38,7 @@ class MarginalPrior(FactorType):
 
     kind = keys.F_WINDOW_PRIOR
 
-    def __init__(self, slots: tuple[Space, ...]) -> None:
+    def __init__(self, slots: tuple[LieGroup, ...]) -> None:
         self.slots = tuple(slots)
         self.res_dim = sum(s.dim for s in self.slots)
         self.name = "marginal_prior_" + "_".join(s.name for s in self.slots)
@@ -49,7 +49,7 @@ class MarginalPrior(FactorType):
     def linearise(self, X, c):
         deltas, blocks = [], []
         for k, sp in enumerate(self.slots):
-            d = sp.local(c[f"Z{k}"], X[k])
+            d = sp.minus(X[k], c[f"Z{k}"])
             deltas.append(d)
             blocks.append(sp.jr_inv(d))
         delta = np.concatenate(deltas, axis=-1)
@@ -66,7 +66,7 @@ class MarginalPrior(FactorType):
 _TYPES: dict[tuple[str, ...], MarginalPrior] = {}
 
 
-def marginal_prior(slots: tuple[Space, ...]) -> MarginalPrior:
+def marginal_prior(slots: tuple[LieGroup, ...]) -> MarginalPrior:
     """The (shared) factor type of a marginal prior over ``slots``."""
     key = tuple(s.name for s in slots)
     if key not in _TYPES:

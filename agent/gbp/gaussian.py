@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.gbp import kernels
-from agent.gbp.kernels import JITTER, JITTER_ABS
 from agent.gbp.settings import GBPSettings
-from agent.gbp.spaces import Space
+from agent.kernels import linalg as KL
+from agent.kernels import transport as KT
+from agent.kernels.linalg import JITTER, JITTER_ABS
+from agent.lie import LieGroup
 
 __all__ = [
     "JITTER",
@@ -32,12 +33,14 @@ __all__ = [
     "transport_numpy",
 ]
 
-# The public functions run the numba kernels of agent.gbp.kernels; the ``*_numpy``
+# The public functions run the numba kernels of agent.kernels; the ``*_numpy``
 # functions are the reference they reproduce (to rounding). Every process of a run must
 # use the same path, so this is a module constant, not an environment variable.
 USE_KERNELS = True
 
 
+#: The compiled transport of each matrix group.
+_TRANSPORT = {"SE3": KT.transport_se3_kernel, "SE2": KT.transport_se2_kernel}
 _F64 = np.dtype(np.float64)
 _I64 = np.dtype(np.int64)
 _NO_SEG = np.zeros(0, np.int64)
@@ -67,14 +70,14 @@ def _singular(bad: int) -> None:
 
 # ------------------------------------------------------------------ numpy reference
 def transport_numpy(
-    space: Space, point: np.ndarray, eta: np.ndarray, lam: np.ndarray, X: np.ndarray
+    space: LieGroup, point: np.ndarray, eta: np.ndarray, lam: np.ndarray, X: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Move Gaussians from the tangent at ``point`` to the tangent at ``X``.
 
     With ``a = X (-) point`` and ``B = Jr(a)^-1`` (so ``d_point ~= a + B d_X``):
     ``Lambda' = B^T Lambda B`` and ``eta' = B^T (eta - Lambda a)``.
     """
-    a = space.local(point, X)
+    a = space.minus(X, point)
     r = eta - np.einsum("...ij,...j->...i", lam, a)
     if space.euclidean:
         return r, lam
@@ -84,7 +87,7 @@ def transport_numpy(
 
 
 def transport_by_step_numpy(
-    space: Space, eta: np.ndarray, lam: np.ndarray, B: np.ndarray, d: np.ndarray
+    space: LieGroup, eta: np.ndarray, lam: np.ndarray, B: np.ndarray, d: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Transport from X to ``X (+) d`` given ``B = Jr(d)^-1`` (broadcast over messages)."""
     r = eta - np.einsum("...ij,...j->...i", lam, d)
@@ -187,7 +190,7 @@ def _batch(*shapes: tuple[int, ...]) -> bool:
 
 
 def transport(
-    space: Space, point: np.ndarray, eta: np.ndarray, lam: np.ndarray, X: np.ndarray
+    space: LieGroup, point: np.ndarray, eta: np.ndarray, lam: np.ndarray, X: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Move Gaussians from the tangent at ``point`` to the tangent at ``X``.
 
@@ -221,21 +224,18 @@ def transport(
         lc = _c(np.broadcast_to(lam, shape + (d, d))).reshape(-1, d, d)
     eta_o = np.empty(e.shape)
     if space.euclidean:
-        kernels.transport_rn_kernel(P, e, lc, Xc, eta_o)
+        KT.transport_rn_kernel(P, e, lc, Xc, eta_o)
         lam_o = lam  # information unchanged (the same object, as the reference)
         return (eta_o if shape is None else eta_o.reshape(shape + (d,))), lam_o
     lam_o = np.empty(lc.shape)
-    if d == 6:
-        kernels.transport_se3_kernel(P, e, lc, Xc, eta_o, lam_o)
-    else:
-        _singular(kernels.transport_se2_kernel(P, e, lc, Xc, eta_o, lam_o))
+    _singular(_TRANSPORT[space.name](P, e, lc, Xc, eta_o, lam_o))
     if shape is None:
         return eta_o, lam_o
     return eta_o.reshape(shape + (d,)), lam_o.reshape(shape + (d, d))
 
 
 def transport_by_step(
-    space: Space,
+    space: LieGroup,
     eta: np.ndarray,
     lam: np.ndarray,
     B: np.ndarray,
@@ -258,14 +258,14 @@ def transport_by_step(
         dc = _c(np.broadcast_to(dc, (n, D)))
     eta_o = np.empty(e.shape)
     if space.euclidean:
-        kernels.transport_by_step_rn_kernel(e, _c(lam), dc, sg, eta_o)
+        KT.transport_by_step_rn_kernel(e, _c(lam), dc, sg, eta_o)
         return eta_o, lam
     Bc = _c(B)
     if seg is None and Bc.shape[0] != n:
         Bc = _c(np.broadcast_to(Bc, (n, D, D)))
     lc = _c(lam)
     lam_o = np.empty(lc.shape)
-    kernels.transport_by_step_kernel(e, lc, Bc, dc, sg, eta_o, lam_o)
+    KT.transport_by_step_kernel(e, lc, Bc, dc, sg, eta_o, lam_o)
     return eta_o, lam_o
 
 
@@ -278,14 +278,14 @@ def solve(lam: np.ndarray, eta: np.ndarray) -> np.ndarray:
     if np.ndim(lam) == 3 and np.ndim(eta) == 2 and _batch(np.shape(lam), np.shape(eta)):
         lc, e = _c(lam), _c(eta)
         x = np.empty(e.shape)
-        _singular(kernels.solve_kernel(lc, e, x))
+        _singular(KL.solve_kernel(lc, e, x))
         return x
     D = np.shape(lam)[-1]
     shape = np.broadcast_shapes(np.shape(lam)[:-2], np.shape(eta)[:-1])
     lc = _c(np.broadcast_to(lam, shape + (D, D))).reshape(-1, D, D)
     e = _c(np.broadcast_to(eta, shape + (D,))).reshape(-1, D)
     x = np.empty(e.shape)
-    _singular(kernels.solve_kernel(lc, e, x))
+    _singular(KL.solve_kernel(lc, e, x))
     return x.reshape(shape + (D,))
 
 
@@ -322,7 +322,7 @@ def marginal(
     n = lc.shape[0]
     eta_m = np.empty((n, nk))
     lam_m = np.empty((n, nk, nk))
-    bad = kernels.marginal_kernel(lc, e, k, o, eta_m, lam_m)
+    bad = KL.marginal_kernel(lc, e, k, o, eta_m, lam_m)
     if bad < 0:
         raise IndexError(f"marginal: index out of range for a joint of dimension {D}")
     _singular(bad)
@@ -372,7 +372,7 @@ def energy_regulariser(
     Lr, E, w = np.empty((n, m)), np.empty(n), np.empty(n)
     lam = np.array(lam, dtype=np.float64)  # updated in place: a fresh copy
     cap = np.inf if s.lambda_max is None else float(s.lambda_max)
-    kernels.energy_regulariser_kernel(
+    KL.energy_regulariser_kernel(
         _c(L),
         rc,
         _c(prev),
@@ -408,7 +408,7 @@ def factor_joint(
     n, _, D = Jc.shape
     lam_j = np.empty((n, D, D))
     eta_j = np.empty((n, D))
-    kernels.factor_joint_kernel(
+    KL.factor_joint_kernel(
         Jc,
         _c(L),
         _c(Lr),
@@ -418,7 +418,7 @@ def factor_joint(
         eta_j,
     )
     if len(in_lam):
-        kernels.add_blocks_kernel(
+        KL.add_blocks_kernel(
             lam_j,
             eta_j,
             tuple(_c(a) for a in in_lam),
@@ -446,7 +446,7 @@ def factor_messages(
     dims = np.diff(offs)
     eta_o = tuple(np.empty((n, int(d))) for d in dims)
     lam_o = tuple(np.empty((n, int(d), int(d))) for d in dims)
-    bad = kernels.factor_messages_kernel(
+    bad = KL.factor_messages_kernel(
         lc,
         _c(eta_j),
         tuple(_c(a) for a in in_lam),

@@ -30,8 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.factors.base import FactorType
-from agent.gbp import kernels, keys
+from agent.gbp import keys
+from agent.gbp.factor import FactorType
 from agent.gbp.gaussian import (
     energy_regulariser,
     factor_joint,
@@ -41,54 +41,14 @@ from agent.gbp.gaussian import (
     transport_by_step,
 )
 from agent.gbp.settings import GBPSettings
-from agent.gbp.spaces import SPACES, Space
 from agent.gbp.table import Table
+from agent.kernels.rng import uniform_edges
+from agent.lie import LieGroup
 
 F2V, V2F = 0, 1
 
 
-class ConstantMessage(FactorType):
-    """A unary factor whose factor-to-variable message is a fixed Gaussian
-    ``(point, eta, Lambda)`` (the prior left by :meth:`FactorGraph.marginalise`).
-
-    The engine never linearises it: its message is written once (or merged into, see
-    :meth:`FactorGraph.marginalise`) and, like any stored message, transported from its
-    point to the variable's current estimate every time it is used."""
-
-    kind = keys.F_WINDOW_PRIOR
-    constant = True
-
-    def __init__(self, space: Space) -> None:
-        self.slots = (space,)
-        self.res_dim = space.dim
-        self.name = f"window_prior_{space.name}"
-        self.consts = {}
-
-    def linearise(self, X, c):  # pragma: no cover - the engine never calls it
-        raise NotImplementedError("a constant-message factor has no measurement model")
-
-
-WINDOW_PRIOR: dict[str, ConstantMessage] = {n: ConstantMessage(sp) for n, sp in SPACES.items()}
-"""The constant-message factor type of each variable space."""
-
-
-def window_prior_key(var_key: int) -> int:
-    """Key of the (single) constant-message factor on variable ``var_key``: kind
-    ``F_WINDOW_PRIOR``, the variable's owner and time, the variable's kind as ``aux``."""
-    v = int(var_key) >> 19
-    return keys.factor_key(keys.F_WINDOW_PRIOR, (v >> 20) & 0xFFFF, v & 0xFFFFF, v >> 36)
-
-
-@dataclass
-class MarginaliseStats:
-    vars_removed: int = 0
-    factors_removed: int = 0
-    edges_removed: int = 0
-    priors_new: int = 0
-    priors_merged: int = 0
-
-
-def _msg_columns(space: Space, prefix: str) -> dict:
+def _msg_columns(space: LieGroup, prefix: str) -> dict:
     d = space.dim
     return {
         f"{prefix}_pt": (space.point_shape, np.float64, 0.0),
@@ -101,7 +61,7 @@ def _msg_columns(space: Space, prefix: str) -> dict:
 class VarStore:
     """Variables of one space: key, current point, last belief (at that point)."""
 
-    def __init__(self, space: Space) -> None:
+    def __init__(self, space: LieGroup) -> None:
         self.space = space
         d = space.dim
         self.t = Table(
@@ -121,7 +81,7 @@ class EdgeStore:
     ``*_out``: what the local side last computed; ``*_in``: what the other side reads.
     """
 
-    def __init__(self, space: Space) -> None:
+    def __init__(self, space: LieGroup) -> None:
         self.space = space
         cols = {
             "key": ((), np.int64, -1),
@@ -190,13 +150,13 @@ class FactorGraph:
         self.blocks: dict[str, FactorBlock] = {}
 
     # ------------------------------------------------------------------ building
-    def _stores(self, space: Space) -> tuple[VarStore, EdgeStore]:
+    def _stores(self, space: LieGroup) -> tuple[VarStore, EdgeStore]:
         if space.name not in self.vars:
             self.vars[space.name] = VarStore(space)
             self.edges[space.name] = EdgeStore(space)
         return self.vars[space.name], self.edges[space.name]
 
-    def add_variable(self, space: Space, key: int, point: np.ndarray) -> int:
+    def add_variable(self, space: LieGroup, key: int, point: np.ndarray) -> int:
         vs, _ = self._stores(space)
         if key in vs.index:
             raise ValueError(f"variable {key} exists")
@@ -204,14 +164,14 @@ class FactorGraph:
         vs.index[key] = i
         return i
 
-    def has_variable(self, space: Space, key: int) -> bool:
+    def has_variable(self, space: LieGroup, key: int) -> bool:
         return space.name in self.vars and key in self.vars[space.name].index
 
-    def point(self, space: Space, key: int) -> np.ndarray:
+    def point(self, space: LieGroup, key: int) -> np.ndarray:
         vs = self.vars[space.name]
         return vs.t["point"][vs.index[key]].copy()
 
-    def _edge(self, space: Space, ekey: int, var_key: int) -> int:
+    def _edge(self, space: LieGroup, ekey: int, var_key: int) -> int:
         vs, es = self._stores(space)
         j = es.index.get(ekey)
         if j is None:
@@ -267,7 +227,7 @@ class FactorGraph:
             **{"c_" + k: v for k, v in consts.items()},
         )
 
-    def add_remote_factor_edge(self, space: Space, ekey: int, var_key: int) -> None:
+    def add_remote_factor_edge(self, space: LieGroup, ekey: int, var_key: int) -> None:
         """Register, on the variable's side, an edge whose factor lives on another robot."""
         self._edge(space, ekey, var_key)
 
@@ -285,14 +245,14 @@ class FactorGraph:
     ) -> np.ndarray:
         if p <= 0.0:
             return np.zeros(len(ekeys), bool)
-        return kernels.uniform_edges(self.s.seed, ekeys, direction, step, it) < p
+        return uniform_edges(self.s.seed, ekeys, direction, step, it) < p
 
     def _factor_phase(self, blk: FactorBlock, step: int, it: int, st: IterStats) -> None:
         ft, t, s = blk.ftype, blk.t, self.s
         if t.n == 0:
             return
         st.n_factors += t.n
-        if getattr(ft, "constant", False):
+        if ft.constant:
             return  # its message is fixed and already delivered
         E_idx = t["edges"]
         stores = [self.edges[sp.name] for sp in ft.slots]
@@ -367,10 +327,8 @@ class FactorGraph:
         b_lam = np.add.reduceat(lam, starts, axis=0)
         d = solve(b_lam, b_eta)
         X = vs.t["point"][vseg]
-        if sp.euclidean:
-            Xn, B = sp.retract(X, d), d  # (B unused for Euclidean spaces)
-        else:
-            Xn, B = kernels.plus(X, d), kernels.jr_inv(sp.dim, d)
+        Xn = sp.plus(X, d)
+        B = d if sp.euclidean else sp.jr_inv(d)  # (B unused for Euclidean spaces)
         b_eta, b_lam = transport_by_step(sp, b_eta, b_lam, B, d)
         seg_of_edge = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(o)]))
         m_eta, m_lam = transport_by_step(sp, eta, lam, B, d, seg=seg_of_edge)
@@ -401,157 +359,6 @@ class FactorGraph:
             "factors": sum(b.t.n for b in self.blocks.values()),
             "edges": sum(e.t.n for e in self.edges.values()),
         }
-
-    def marginalise(self, var_keys, keep_messages: bool = True) -> MarginaliseStats:
-        """Remove the variables ``var_keys`` (those of them in this graph), keeping what
-        they told the rest of the graph as constant priors (``keep_messages=False``: keep
-        nothing, the caller has summarised them, see :mod:`agent.gbp.local_marginal`).
-
-        For every factor with a slot on a leaving variable (wherever that variable
-        lives), each slot on a *staying* variable of this graph turns the message that
-        variable currently holds from the factor (its ``f2v_in``: the last one delivered,
-        stale ones included) into a constant message (:class:`ConstantMessage`); then the
-        factor, its edges, the leaving variables and every edge into them are removed and
-        the tables compacted (indices remapped, sort caches rebuilt). A variable has at
-        most one constant-message factor (key :func:`window_prior_key`): new priors and
-        its existing one are transported to its current estimate and summed there, so the
-        graph stays bounded however long a window slides.
-
-        Why this is the right approximation. The message ``m_{f->s}`` a factor ``f``
-        sends to a staying variable ``s`` is the product of ``f``'s potential and
-        everything ``f`` hears from its other slots, integrated over them (eq. 3): it is
-        the summary of the whole leaving side as seen through ``f``. On a tree that
-        summary is exact once GBP has converged: ``m_{f->s}`` equals the integral of
-        every factor beyond ``f`` over every variable beyond it, so replacing that
-        subtree by ``m_{f->s}`` as a unary factor leaves every remaining marginal (mean
-        and covariance) unchanged, which is marginalisation by Schur complement. On a
-        loopy graph (a robot's extrinsic ties all its timesteps) exact marginalisation
-        would put one dense prior on the leaving variables' whole Markov blanket; keeping
-        only the per-variable messages drops the correlations inside that blanket, which
-        is the same Bethe approximation loopy GBP already makes on every edge: at the
-        moment of marginalisation each staying belief is exactly what it was (the messages
-        are the ones it already sums, moved to its current point), and no factor spanning
-        several variables or robots is created, so the graph stays sparse and each robot
-        marginalises alone. As with any fixed-lag smoother, the leaving part is frozen at
-        its last linearisation (its information can no longer be relinearised); on a
-        manifold the constant message is transported to the current estimate at first
-        order, like every other stored message.
-
-        A factor slot on a remote variable (owned by another robot, not in this graph)
-        creates nothing here: its owner keeps the last message it received on that edge.
-        """
-        leaving = np.array(sorted({int(k) for k in var_keys}), dtype=np.int64)
-        ms = MarginaliseStats()
-        if len(leaving) == 0:
-            return ms
-        dead_edges = {name: np.zeros(es.t.n, bool) for name, es in self.edges.items()}
-        # (space, staying var row) -> [(edge key, point, eta, lam)]
-        contrib: dict[tuple[str, int], list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]] = {}
-        keep_factors: dict[str, np.ndarray] = {}
-        for bname, blk in self.blocks.items():
-            t = blk.t
-            if t.n == 0:
-                continue
-            ft = blk.ftype
-            E = t["edges"]
-            vk = [self.edges[sp.name].t["var_key"][E[:, k]] for k, sp in enumerate(ft.slots)]
-            out = [np.isin(v, leaving) for v in vk]
-            touched = np.logical_or.reduce(out)
-            if not touched.any():
-                continue
-            idx = np.flatnonzero(touched)
-            for k, sp in enumerate(ft.slots):
-                et = self.edges[sp.name].t
-                e = E[idx, k]
-                dead_edges[sp.name][e] = True
-                stay = e[~out[k][idx] & (et["var"][e] >= 0) & et["f2v_in_ok"][e]]
-                for j in stay.tolist() if keep_messages else ():
-                    contrib.setdefault((sp.name, int(et["var"][j])), []).append(
-                        (
-                            int(et["key"][j]),
-                            et["f2v_in_pt"][j].copy(),
-                            et["f2v_in_eta"][j].copy(),
-                            et["f2v_in_lam"][j].copy(),
-                        )
-                    )
-            keep_factors[bname] = ~touched
-        # merged priors, computed at each staying variable's current point
-        merged: list[tuple[Space, int, np.ndarray, np.ndarray, np.ndarray, bool]] = []
-        for (name, v), items in sorted(contrib.items()):
-            vs, es = self.vars[name], self.edges[name]
-            vkey = int(vs.t["key"][v])
-            wek = keys.edge_key(window_prior_key(vkey), 0)
-            j = es.index.get(wek)
-            exists = j is not None and not dead_edges[name][j]
-            if exists and es.t["f2v_in_ok"][j]:
-                items = items + [
-                    (wek, es.t["f2v_in_pt"][j], es.t["f2v_in_eta"][j], es.t["f2v_in_lam"][j])
-                ]
-            items.sort(key=lambda x: x[0])
-            X = vs.t["point"][v]
-            pts = np.stack([x[1] for x in items])
-            eta, lam = transport(
-                vs.space,
-                pts,
-                np.stack([x[2] for x in items]),
-                np.stack([x[3] for x in items]),
-                np.broadcast_to(X, pts.shape),
-            )
-            # sequential sum in edge-key order (the same in every graph that holds v)
-            e_sum, l_sum = eta[0].copy(), lam[0].copy()
-            for i in range(1, len(items)):
-                e_sum += eta[i]
-                l_sum += lam[i]
-            merged.append((vs.space, vkey, X.copy(), e_sum, 0.5 * (l_sum + l_sum.T), exists))
-        for name, es in self.edges.items():
-            if es.t.n:
-                dead_edges[name] |= np.isin(es.t["var_key"], leaving)
-        # compaction: factors, then edges (remap factor edge indices), then variables
-        for bname, keep in keep_factors.items():
-            ms.factors_removed += int((~keep).sum())
-            self.blocks[bname].t.keep(keep)
-        eremap: dict[str, np.ndarray] = {}
-        for name, es in self.edges.items():
-            ms.edges_removed += int(dead_edges[name].sum())
-            eremap[name] = es.t.keep(~dead_edges[name])
-            es.index = {int(k): i for i, k in enumerate(es.t["key"].tolist())}
-            es.invalidate()
-        for blk in self.blocks.values():
-            E = blk.t["edges"]
-            for k, sp in enumerate(blk.ftype.slots):
-                E[:, k] = eremap[sp.name][E[:, k]]
-            if (E < 0).any():  # pragma: no cover - a kept factor lost an edge
-                raise RuntimeError(f"marginalise: a {blk.ftype.name} factor lost an edge")
-        for name, vs in self.vars.items():
-            if vs.t.n == 0:
-                continue
-            gone = np.isin(vs.t["key"], leaving)
-            if not gone.any():
-                continue
-            ms.vars_removed += int(gone.sum())
-            vremap = vs.t.keep(~gone)
-            vs.index = {int(k): i for i, k in enumerate(vs.t["key"].tolist())}
-            var = self.edges[name].t["var"]
-            new = np.where(var >= 0, vremap[np.maximum(var, 0)], -1)
-            if ((var >= 0) & (new < 0)).any():  # pragma: no cover - an edge outlived its var
-                raise RuntimeError("marginalise: an edge into a removed variable survived")
-            var[:] = new
-            self.edges[name].invalidate()
-        for space, vkey, X, eta, lam, exists in merged:
-            es = self.edges[space.name]
-            fkey = window_prior_key(vkey)
-            if exists:
-                ms.priors_merged += 1
-            else:
-                self.add_factor(WINDOW_PRIOR[space.name], fkey, [vkey], np.zeros((space.dim,) * 2))
-                ms.priors_new += 1
-            j = es.index[keys.edge_key(fkey, 0)]
-            for pre in ("f2v_out", "f2v_in"):
-                es.t[pre + "_pt"][j] = X
-                es.t[pre + "_eta"][j] = eta
-                es.t[pre + "_lam"][j] = lam
-                es.t[pre + "_ok"][j] = True
-        return ms
 
     # ------------------------------------------------------------------ remote messages
     def remote_out(self, step: int, it: int) -> list[tuple[str, int, np.ndarray]]:

@@ -15,9 +15,11 @@ import numpy as np
 V_T_WB, V_T_BS, V_T_BM, V_T_WS, V_T_WM = 0, 1, 2, 3, 4
 VAR_KIND_NAMES = {V_T_WB: "T_WB", V_T_BS: "T_BS", V_T_BM: "t_BM", V_T_WS: "T_WS", V_T_WM: "t_WM"}
 
-# factor kinds (their order is the order of summation at a variable)
+# factor kinds (their order is the order of summation at a variable); an inter-robot
+# observation has one kind whatever its measurement model, so that the observed robot knows
+# the key of the edge into its marker from the observer's id alone
 F_PRIOR_POSE, F_PRIOR_SENSOR, F_PRIOR_MARKER, F_ODOMETRY = 0, 1, 2, 3
-F_SENSOR_CALIB, F_MARKER_CALIB, F_RANGE_BEARING, F_LANDMARK = 4, 5, 6, 7
+F_SENSOR_CALIB, F_MARKER_CALIB, F_OBSERVATION, F_LANDMARK = 4, 5, 6, 7
 F_WINDOW_PRIOR = 8
 
 

@@ -1,17 +1,17 @@
-"""SE(2), batched over leading axes, float64.
-
-Elements are (..., 3, 3) homogeneous matrices; tangent vectors (..., 3) in the order
-[rho_x, rho_y, theta]. Same conventions as :mod:`agent.lie.se3` (right plus/minus,
-Jacobians as outputs; Sola et al., arXiv:1812.01537, Appendix C).
-"""
+"""SE(2): homogeneous matrices (..., 3, 3), tangent (..., 3) as [rho_x, rho_y, theta]. Same
+conventions as SE(3) (Sola et al., arXiv:1812.01537, Appendix C)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from agent.lie import so2
+from agent.kernels import lie as K
+from agent.lie.base import Jacobians, LieGroup, batched
+from agent.lie.rn import R2
+from agent.lie.so2 import angle, rotation
 
 _SMALL = 1e-5
+_MID = 1e-2  # below it (t - sin t)/t^2 uses its series (its closed form loses ~1e-16/t)
 
 
 def _make(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -20,26 +20,6 @@ def _make(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T[..., :2, 2] = t
     T[..., 2, 2] = 1.0
     return T
-
-
-def from_xytheta(x: np.ndarray, y: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    return _make(so2.exp(theta), np.stack([np.asarray(x, float), np.asarray(y, float)], -1))
-
-
-def to_xytheta(T: np.ndarray) -> np.ndarray:
-    return np.stack([T[..., 0, 2], T[..., 1, 2], so2.log(T[..., :2, :2])], -1)
-
-
-def identity(shape: tuple[int, ...] = ()) -> np.ndarray:
-    return np.broadcast_to(np.eye(3), shape + (3, 3)).copy()
-
-
-def rot(T: np.ndarray) -> np.ndarray:
-    return T[..., :2, :2]
-
-
-def trans(T: np.ndarray) -> np.ndarray:
-    return T[..., :2, 2]
 
 
 def _ab(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -57,121 +37,108 @@ def _v(theta: np.ndarray) -> np.ndarray:
     return np.stack([np.stack([a, -b], -1), np.stack([b, a], -1)], -2)
 
 
-def exp(xi: np.ndarray) -> np.ndarray:
-    xi = np.asarray(xi, dtype=np.float64)
-    th = xi[..., 2]
-    t = np.einsum("...ij,...j->...i", _v(th), xi[..., :2])
-    return _make(so2.exp(th), t)
+class _SE2(LieGroup):
+    name = "SE2"
+    dim = 3
+    point_shape = (3, 3)
+    acts_on = R2
+    SMALL = _SMALL
+    MID = _MID
+
+    @staticmethod
+    def from_xytheta(x: np.ndarray, y: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        return _make(rotation(theta), np.stack([np.asarray(x, float), np.asarray(y, float)], -1))
+
+    @staticmethod
+    def to_xytheta(T: np.ndarray) -> np.ndarray:
+        return np.stack([T[..., 0, 2], T[..., 1, 2], angle(T[..., :2, :2])], -1)
+
+    def exp(self, xi: np.ndarray) -> np.ndarray:
+        xi = np.asarray(xi, dtype=np.float64)
+        th = xi[..., 2]
+        t = np.einsum("...ij,...j->...i", _v(th), xi[..., :2])
+        return _make(rotation(th), t)
+
+    def log(self, T: np.ndarray) -> np.ndarray:
+        T = np.asarray(T, dtype=np.float64)
+        th = angle(T[..., :2, :2])
+        a, b = _ab(th)
+        det = a * a + b * b
+        Vinv = np.stack([np.stack([a, b], -1), np.stack([-b, a], -1)], -2) / det[..., None, None]
+        rho = np.einsum("...ij,...j->...i", Vinv, T[..., :2, 2])
+        return np.concatenate([rho, th[..., None]], -1)
+
+    def inverse(self, T: np.ndarray) -> np.ndarray:
+        Rt = np.swapaxes(T[..., :2, :2], -1, -2)
+        return _make(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :2, 2]))
+
+    def plus(self, X: np.ndarray, d: np.ndarray) -> np.ndarray:
+        if batched(X, d) and X.ndim == 3 and d.ndim == 2:
+            return K.plus(X, d)
+        return X @ self.exp(d)
+
+    def minus(self, Y: np.ndarray, X: np.ndarray) -> np.ndarray:
+        if batched(Y, X) and Y.ndim == 3 and X.ndim == 3:
+            return K.minus(3, Y, X)
+        return self.log(self.inverse(X) @ Y)
+
+    def adjoint(self, T: np.ndarray) -> np.ndarray:
+        """``Ad(T) = [[R, [t_y, -t_x]^T], [0, 1]]``."""
+        A = np.zeros(T.shape[:-2] + (3, 3))
+        A[..., :2, :2] = T[..., :2, :2]
+        A[..., 0, 2] = T[..., 1, 2]
+        A[..., 1, 2] = -T[..., 0, 2]
+        A[..., 2, 2] = 1.0
+        return A
+
+    def jr(self, xi: np.ndarray) -> np.ndarray:
+        xi = np.asarray(xi, dtype=np.float64)
+        r1, r2, th = xi[..., 0], xi[..., 1], xi[..., 2]
+        small = np.abs(th) < _SMALL
+        ts = np.where(small, 1.0, th)
+        a, b = _ab(th)
+        # j13 = r1 (t - sin t)/t^2 - r2 (1 - cos t)/t^2, j23 = r1 (1 - cos t)/t^2 + r2 (t -
+        # sin t)/t^2, without catastrophic cancellation: 1 - cos t = 2 sin^2(t/2)
+        t2 = th * th
+        mid = np.abs(th) < _MID
+        tm = np.where(mid, 1.0, th)
+        tms = np.where(mid, th * (1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0), (tm - np.sin(tm)) / tm**2)
+        omc = np.where(small, 0.5 - t2 / 24.0, 2.0 * np.sin(0.5 * ts) ** 2 / (ts * ts))
+        J = np.zeros(xi.shape[:-1] + (3, 3))
+        J[..., 0, 0] = a
+        J[..., 0, 1] = b
+        J[..., 1, 0] = -b
+        J[..., 1, 1] = a
+        J[..., 0, 2] = r1 * tms - r2 * omc
+        J[..., 1, 2] = r1 * omc + r2 * tms
+        J[..., 2, 2] = 1.0
+        return J
+
+    def jr_inv(self, xi: np.ndarray) -> np.ndarray:
+        xi = np.asarray(xi, dtype=np.float64)
+        if batched(xi) and xi.ndim == 2:
+            return K.jr_inv(3, xi)
+        return np.linalg.inv(self.jr(xi))
+
+    def jl_inv(self, xi: np.ndarray) -> np.ndarray:
+        return np.linalg.inv(self.jl(xi))
+
+    def act(self, X: np.ndarray, p: np.ndarray) -> Jacobians:
+        """``y = R p + t``: ``J_X = [R, R [1]x p]`` (2x3), ``J_p = R``."""
+        R = X[..., :2, :2]
+        p = np.asarray(p, dtype=np.float64)
+        y = np.einsum("...ij,...j->...i", R, p) + X[..., :2, 2]
+        perp = np.stack([-p[..., 1], p[..., 0]], -1)
+        JX = np.concatenate([R, np.einsum("...ij,...j->...i", R, perp)[..., None]], -1)
+        return y, JX, R.copy()
+
+    def act_inv(self, X: np.ndarray, p: np.ndarray) -> Jacobians:
+        """``q = R^T (p - t)``: ``J_X = [-I, (q_y, -q_x)]``, ``J_p = R^T``."""
+        Rt = np.swapaxes(X[..., :2, :2], -1, -2)
+        q = np.einsum("...ij,...j->...i", Rt, p - X[..., :2, 2])
+        n = q.shape[:-1]
+        perp = np.stack([q[..., 1], -q[..., 0]], -1)[..., None]
+        return q, np.concatenate([-np.broadcast_to(np.eye(2), n + (2, 2)), perp], -1), Rt
 
 
-def log(T: np.ndarray) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    th = so2.log(rot(T))
-    a, b = _ab(th)
-    det = a * a + b * b
-    Vinv = np.stack([np.stack([a, b], -1), np.stack([-b, a], -1)], -2) / det[..., None, None]
-    rho = np.einsum("...ij,...j->...i", Vinv, trans(T))
-    return np.concatenate([rho, th[..., None]], -1)
-
-
-def inverse(T: np.ndarray) -> np.ndarray:
-    Rt = np.swapaxes(rot(T), -1, -2)
-    return _make(Rt, -np.einsum("...ij,...j->...i", Rt, trans(T)))
-
-
-def _batch(*arrays: np.ndarray) -> bool:
-    """Whether the compiled scalar kernels (agent.gbp.kernels, tested equal to these
-    functions) can take the call: plain non-empty (n, ...) float64 stacks."""
-    return (
-        all(
-            isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim >= 2 and len(a) > 0
-            for a in arrays
-        )
-        and len({len(a) for a in arrays}) == 1
-    )
-
-
-def plus(X: np.ndarray, d: np.ndarray) -> np.ndarray:
-    return X @ exp(d)
-
-
-def minus(Y: np.ndarray, X: np.ndarray) -> np.ndarray:
-    if _batch(Y, X) and Y.ndim == 3 and X.ndim == 3:
-        from agent.gbp import kernels
-
-        return kernels.minus(3, Y, X)
-    return log(inverse(X) @ Y)
-
-
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """``Ad(T) = [[R, [t_y, -t_x]^T], [0, 1]]``."""
-    A = np.zeros(T.shape[:-2] + (3, 3))
-    A[..., :2, :2] = rot(T)
-    A[..., 0, 2] = T[..., 1, 2]
-    A[..., 1, 2] = -T[..., 0, 2]
-    A[..., 2, 2] = 1.0
-    return A
-
-
-def jr(xi: np.ndarray) -> np.ndarray:
-    xi = np.asarray(xi, dtype=np.float64)
-    r1, r2, th = xi[..., 0], xi[..., 1], xi[..., 2]
-    small = np.abs(th) < _SMALL
-    ts = np.where(small, 1.0, th)
-    a, b = _ab(th)
-    # j13 = r1 (t - sin t)/t^2 - r2 (1 - cos t)/t^2, j23 = r1 (1 - cos t)/t^2 + r2 (t - sin t)/t^2,
-    # written without catastrophic cancellation: 1 - cos t = 2 sin^2(t/2), and (t - sin t)/t^2
-    # uses its series below 1e-2 (its closed form loses ~1e-16/t).
-    t2 = th * th
-    mid = np.abs(th) < 1e-2
-    tm = np.where(mid, 1.0, th)
-    tms = np.where(mid, th * (1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0), (tm - np.sin(tm)) / tm**2)
-    omc = np.where(small, 0.5 - t2 / 24.0, 2.0 * np.sin(0.5 * ts) ** 2 / (ts * ts))
-    j13 = r1 * tms - r2 * omc
-    j23 = r1 * omc + r2 * tms
-    J = np.zeros(xi.shape[:-1] + (3, 3))
-    J[..., 0, 0] = a
-    J[..., 0, 1] = b
-    J[..., 1, 0] = -b
-    J[..., 1, 1] = a
-    J[..., 0, 2] = j13
-    J[..., 1, 2] = j23
-    J[..., 2, 2] = 1.0
-    return J
-
-
-def jr_inv(xi: np.ndarray) -> np.ndarray:
-    xi = np.asarray(xi, dtype=np.float64)
-    if _batch(xi) and xi.ndim == 2:
-        from agent.gbp import kernels
-
-        return kernels.jr_inv(3, xi)
-    return np.linalg.inv(jr(xi))
-
-
-def jl(xi: np.ndarray) -> np.ndarray:
-    return jr(-np.asarray(xi, dtype=np.float64))
-
-
-def jl_inv(xi: np.ndarray) -> np.ndarray:
-    return np.linalg.inv(jl(xi))
-
-
-def compose(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    Z = X @ Y
-    return Z, adjoint(inverse(Y)), np.broadcast_to(np.eye(3), Z.shape[:-2] + (3, 3)).copy()
-
-
-def between(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    D = inverse(X) @ Y
-    return D, -adjoint(inverse(D)), np.broadcast_to(np.eye(3), D.shape[:-2] + (3, 3)).copy()
-
-
-def act(X: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``y = R p + t`` with ``J_X = [R, R [1]x p]`` (2x3) and ``J_p = R``."""
-    R = rot(X)
-    p = np.asarray(p, dtype=np.float64)
-    y = np.einsum("...ij,...j->...i", R, p) + trans(X)
-    perp = np.stack([-p[..., 1], p[..., 0]], -1)
-    JX = np.concatenate([R, np.einsum("...ij,...j->...i", R, perp)[..., None]], -1)
-    return y, JX, R.copy()
+SE2 = _SE2()

@@ -1,22 +1,16 @@
-"""SE(3), batched over leading axes, float64.
-
-Elements are (..., 4, 4) homogeneous matrices. Tangent vectors are (..., 6) in the
-order [rho (translation), theta (rotation)]. Right plus ``X (+) d = X Exp(d)``,
-right minus ``Y (-) X = Log(X^-1 Y)``. Jacobians are returned as outputs, as in manif
-(Sola et al., arXiv:1812.01537, Appendix D):
-
-- ``compose(X, Y)``: ``J_X = Ad(Y^-1)``, ``J_Y = I``;
-- ``inverse(X)``: ``J = -Ad(X)``;
-- ``between(X, Y) = X^-1 Y``: ``J_X = -Ad(Y^-1 X)``, ``J_Y = I``;
-- ``act(X, p) = R p + t``: ``J_X = [R, -R [p]x]``, ``J_p = R``;
-- ``minus(Y, X)``: ``J_Y = Jr^-1(tau)``, ``J_X = -Jl^-1(tau)``.
+"""SE(3): homogeneous matrices (..., 4, 4), tangent (..., 6) as [rho (translation), theta
+(rotation)]. ``Exp(rho, theta) = [Exp(theta), Jl(theta) rho]``; closed-form left Jacobian
+with Barfoot's ``Q(rho, theta)`` block.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from agent.lie import so3
+from agent.kernels import lie as K
+from agent.lie.base import Jacobians, LieGroup, batched
+from agent.lie.rn import R3
+from agent.lie.so3 import SO3, hat
 
 _SMALL = 1e-2
 
@@ -29,90 +23,6 @@ def _make(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
-def from_rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Build (..., 4, 4) from rotation (..., 3, 3) and translation (..., 3)."""
-    return _make(np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64))
-
-
-def identity(shape: tuple[int, ...] = ()) -> np.ndarray:
-    return np.broadcast_to(np.eye(4), shape + (4, 4)).copy()
-
-
-def rot(T: np.ndarray) -> np.ndarray:
-    return T[..., :3, :3]
-
-
-def trans(T: np.ndarray) -> np.ndarray:
-    return T[..., :3, 3]
-
-
-def exp(xi: np.ndarray) -> np.ndarray:
-    """Exp: (..., 6) -> (..., 4, 4); ``t = Jl(theta) rho``."""
-    xi = np.asarray(xi, dtype=np.float64)
-    rho, th = xi[..., :3], xi[..., 3:]
-    R = so3.exp(th)
-    t = np.einsum("...ij,...j->...i", so3.jl(th), rho)
-    return _make(R, t)
-
-
-def _jl_inv_so3(th: np.ndarray) -> np.ndarray:
-    return so3.jr_inv(-th)
-
-
-def log(T: np.ndarray) -> np.ndarray:
-    """Log: (..., 4, 4) -> (..., 6); ``rho = Jl(theta)^-1 t``."""
-    T = np.asarray(T, dtype=np.float64)
-    th = so3.log(rot(T))
-    rho = np.einsum("...ij,...j->...i", _jl_inv_so3(th), trans(T))
-    return np.concatenate([rho, th], axis=-1)
-
-
-def inverse(T: np.ndarray) -> np.ndarray:
-    R = rot(T)
-    Rt = np.swapaxes(R, -1, -2)
-    return _make(Rt, -np.einsum("...ij,...j->...i", Rt, trans(T)))
-
-
-def _batch(*arrays: np.ndarray) -> bool:
-    """Whether the compiled scalar kernels (agent.gbp.kernels, tested equal to these
-    functions) can take the call: plain non-empty (n, ...) float64 stacks."""
-    return (
-        all(
-            isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim >= 2 and len(a) > 0
-            for a in arrays
-        )
-        and len({len(a) for a in arrays}) == 1
-    )
-
-
-def plus(X: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Right plus ``X Exp(d)``."""
-    if _batch(X, d) and X.ndim == 3 and d.ndim == 2:
-        from agent.gbp import kernels
-
-        return kernels.plus(X, d)
-    return X @ exp(d)
-
-
-def minus(Y: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """Right minus ``Log(X^-1 Y)``: the tangent at X that reaches Y."""
-    if _batch(Y, X) and Y.ndim == 3 and X.ndim == 3:
-        from agent.gbp import kernels
-
-        return kernels.minus(6, Y, X)
-    return log(inverse(X) @ Y)
-
-
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """``Ad(T) = [[R, [t]x R], [0, R]]`` for the [rho, theta] order."""
-    R = rot(T)
-    A = np.zeros(T.shape[:-2] + (6, 6))
-    A[..., :3, :3] = R
-    A[..., 3:, 3:] = R
-    A[..., :3, 3:] = so3.hat(trans(T)) @ R
-    return A
-
-
 def _q_left(rho: np.ndarray, th: np.ndarray) -> np.ndarray:
     """Barfoot's Q(rho, theta): the off-diagonal block of the SE(3) left Jacobian."""
     t = np.linalg.norm(th, axis=-1)
@@ -123,8 +33,8 @@ def _q_left(rho: np.ndarray, th: np.ndarray) -> np.ndarray:
     c1 = np.where(small, 1.0 / 6.0 - t2 / 120.0, (ts - s) / ts**3)
     c2 = np.where(small, 1.0 / 24.0 - t2 / 720.0, (ts * ts + 2.0 * c - 2.0) / (2.0 * ts**4))
     c3 = np.where(small, 1.0 / 120.0 - t2 / 2520.0, (2.0 * ts - 3.0 * s + ts * c) / (2.0 * ts**5))
-    P = so3.hat(rho)
-    W = so3.hat(th)
+    P = hat(rho)
+    W = hat(th)
     WP = W @ P
     PW = P @ W
     WPW = WP @ W
@@ -138,90 +48,124 @@ def _q_left(rho: np.ndarray, th: np.ndarray) -> np.ndarray:
     )
 
 
-def jl(xi: np.ndarray) -> np.ndarray:
-    """Left Jacobian of SE(3), (..., 6, 6)."""
-    xi = np.asarray(xi, dtype=np.float64)
-    rho, th = xi[..., :3], xi[..., 3:]
-    J = np.zeros(xi.shape[:-1] + (6, 6))
-    Jl3 = so3.jl(th)
-    J[..., :3, :3] = Jl3
-    J[..., 3:, 3:] = Jl3
-    J[..., :3, 3:] = _q_left(rho, th)
-    return J
+class _SE3(LieGroup):
+    name = "SE3"
+    dim = 6
+    point_shape = (4, 4)
+    acts_on = R3
+    SMALL = _SMALL
+
+    @staticmethod
+    def from_rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(..., 4, 4) from rotations (..., 3, 3) and translations (..., 3)."""
+        return _make(np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64))
+
+    @staticmethod
+    def rot(T: np.ndarray) -> np.ndarray:
+        return T[..., :3, :3]
+
+    @staticmethod
+    def trans(T: np.ndarray) -> np.ndarray:
+        return T[..., :3, 3]
+
+    def exp(self, xi: np.ndarray) -> np.ndarray:
+        """``t = Jl(theta) rho``."""
+        xi = np.asarray(xi, dtype=np.float64)
+        rho, th = xi[..., :3], xi[..., 3:]
+        R = SO3.exp(th)
+        t = np.einsum("...ij,...j->...i", SO3.jl(th), rho)
+        return _make(R, t)
+
+    def log(self, T: np.ndarray) -> np.ndarray:
+        """``rho = Jl(theta)^-1 t``."""
+        T = np.asarray(T, dtype=np.float64)
+        th = SO3.log(T[..., :3, :3])
+        rho = np.einsum("...ij,...j->...i", SO3.jr_inv(-th), T[..., :3, 3])
+        return np.concatenate([rho, th], axis=-1)
+
+    def inverse(self, T: np.ndarray) -> np.ndarray:
+        Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+        return _make(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
+
+    def plus(self, X: np.ndarray, d: np.ndarray) -> np.ndarray:
+        if batched(X, d) and X.ndim == 3 and d.ndim == 2:
+            return K.plus(X, d)
+        return X @ self.exp(d)
+
+    def minus(self, Y: np.ndarray, X: np.ndarray) -> np.ndarray:
+        if batched(Y, X) and Y.ndim == 3 and X.ndim == 3:
+            return K.minus(6, Y, X)
+        return self.log(self.inverse(X) @ Y)
+
+    def adjoint(self, T: np.ndarray) -> np.ndarray:
+        """``Ad(T) = [[R, [t]x R], [0, R]]`` for the [rho, theta] order."""
+        R = T[..., :3, :3]
+        A = np.zeros(T.shape[:-2] + (6, 6))
+        A[..., :3, :3] = R
+        A[..., 3:, 3:] = R
+        A[..., :3, 3:] = hat(T[..., :3, 3]) @ R
+        return A
+
+    def jl(self, xi: np.ndarray) -> np.ndarray:
+        xi = np.asarray(xi, dtype=np.float64)
+        rho, th = xi[..., :3], xi[..., 3:]
+        J = np.zeros(xi.shape[:-1] + (6, 6))
+        Jl3 = SO3.jl(th)
+        J[..., :3, :3] = Jl3
+        J[..., 3:, 3:] = Jl3
+        J[..., :3, 3:] = _q_left(rho, th)
+        return J
+
+    def jr(self, xi: np.ndarray) -> np.ndarray:
+        return self.jl(-np.asarray(xi, dtype=np.float64))
+
+    def jr_inv(self, xi: np.ndarray) -> np.ndarray:
+        """Closed form ``[[A, -A Q A], [0, A]]``, ``A = Jr_SO3(theta)^-1``,
+        ``Q = Q(-rho, -theta)``."""
+        xi = np.asarray(xi, dtype=np.float64)
+        if batched(xi) and xi.ndim == 2:
+            return K.jr_inv(6, xi)
+        rho, th = xi[..., :3], xi[..., 3:]
+        A = SO3.jr_inv(th)
+        Q = _q_left(-rho, -th)
+        J = np.zeros(xi.shape[:-1] + (6, 6))
+        J[..., :3, :3] = A
+        J[..., 3:, 3:] = A
+        J[..., :3, 3:] = -A @ Q @ A
+        return J
+
+    def act(self, X: np.ndarray, p: np.ndarray) -> Jacobians:
+        """``y = R p + t``: ``J_X = [R, -R [p]x]`` (3x6), ``J_p = R``."""
+        R = X[..., :3, :3]
+        p = np.asarray(p, dtype=np.float64)
+        y = np.einsum("...ij,...j->...i", R, p) + X[..., :3, 3]
+        JX = np.concatenate([R, -R @ hat(p)], axis=-1)
+        return y, JX, R.copy()
+
+    def act_inv(self, X: np.ndarray, p: np.ndarray) -> Jacobians:
+        """``q = R^T (p - t)``: ``J_X = [-I, [q]x]``, ``J_p = R^T``."""
+        Rt = np.swapaxes(X[..., :3, :3], -1, -2)
+        q = np.einsum("...ij,...j->...i", Rt, p - X[..., :3, 3])
+        n = q.shape[:-1]
+        JX = np.concatenate([-np.broadcast_to(np.eye(3), n + (3, 3)), hat(q)], -1)
+        return q, JX, Rt
+
+    def random(
+        self, rng: np.random.Generator, shape: tuple[int, ...] = (), t_scale: float = 1.0
+    ) -> np.ndarray:
+        """Uniformly random rotation (via unit quaternions) and N(0, t_scale^2) translation."""
+        q = rng.normal(size=shape + (4,))
+        q /= np.linalg.norm(q, axis=-1, keepdims=True)
+        w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+        R = np.stack(
+            [
+                np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+                np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+                np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+            ],
+            -2,
+        )
+        return _make(R, rng.normal(size=shape + (3,)) * t_scale)
 
 
-def jr(xi: np.ndarray) -> np.ndarray:
-    """Right Jacobian, ``Jr(xi) = Jl(-xi)``."""
-    return jl(-np.asarray(xi, dtype=np.float64))
-
-
-def jr_inv(xi: np.ndarray) -> np.ndarray:
-    """Inverse right Jacobian in closed form:
-    ``[[A, -A Q A], [0, A]]`` with ``A = Jr_SO3(theta)^-1`` and ``Q = Q(-rho, -theta)``."""
-    xi = np.asarray(xi, dtype=np.float64)
-    if _batch(xi) and xi.ndim == 2:
-        from agent.gbp import kernels
-
-        return kernels.jr_inv(6, xi)
-    rho, th = xi[..., :3], xi[..., 3:]
-    A = so3.jr_inv(th)
-    Q = _q_left(-rho, -th)
-    J = np.zeros(xi.shape[:-1] + (6, 6))
-    J[..., :3, :3] = A
-    J[..., 3:, 3:] = A
-    J[..., :3, 3:] = -A @ Q @ A
-    return J
-
-
-def jl_inv(xi: np.ndarray) -> np.ndarray:
-    return jr_inv(-np.asarray(xi, dtype=np.float64))
-
-
-def compose(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``Z = X Y`` with ``J_X = Ad(Y^-1)``, ``J_Y = I``."""
-    Z = X @ Y
-    return Z, adjoint(inverse(Y)), np.broadcast_to(np.eye(6), Z.shape[:-2] + (6, 6)).copy()
-
-
-def inverse_j(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``X^-1`` with ``J = -Ad(X)``."""
-    return inverse(X), -adjoint(X)
-
-
-def between(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``D = X^-1 Y`` with ``J_X = -Ad(D^-1)``, ``J_Y = I``."""
-    D = inverse(X) @ Y
-    return D, -adjoint(inverse(D)), np.broadcast_to(np.eye(6), D.shape[:-2] + (6, 6)).copy()
-
-
-def act(X: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``y = R p + t`` with ``J_X = [R, -R [p]x]`` (3x6) and ``J_p = R``."""
-    R = rot(X)
-    p = np.asarray(p, dtype=np.float64)
-    y = np.einsum("...ij,...j->...i", R, p) + trans(X)
-    JX = np.concatenate([R, -R @ so3.hat(p)], axis=-1)
-    return y, JX, R.copy()
-
-
-def minus_j(Y: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``tau = Y (-) X`` with ``J_Y = Jr^-1(tau)``, ``J_X = -Jl^-1(tau)``."""
-    tau = minus(Y, X)
-    return tau, jr_inv(tau), -jl_inv(tau)
-
-
-def random(
-    rng: np.random.Generator, shape: tuple[int, ...] = (), t_scale: float = 1.0
-) -> np.ndarray:
-    """Uniformly random rotation (via unit quaternions) and N(0, t_scale^2) translation."""
-    q = rng.normal(size=shape + (4,))
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-    return _make(R, rng.normal(size=shape + (3,)) * t_scale)
+SE3 = _SE3()

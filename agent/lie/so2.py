@@ -1,12 +1,13 @@
-"""SO(2), batched, float64: angles as (...,) arrays, matrices as (..., 2, 2).
+"""SO(2): rotation matrices (..., 2, 2), tangent (..., 1) holding the angle.
 
-Tangent is the angle itself; ``Jr = Jl = 1``. ``wrap`` maps to (-pi, pi], which is the
-right minus of SO(2) written on angles: ``b (-) a = wrap(b - a)``.
+``Jr = Jl = 1``; right minus is ``wrap(b - a)`` on angles. :func:`wrap` maps to (-pi, pi].
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from agent.lie.base import Jacobians, LieGroup, eye
 
 
 def wrap(a: np.ndarray) -> np.ndarray:
@@ -17,16 +18,61 @@ def wrap(a: np.ndarray) -> np.ndarray:
     return np.where(w <= -np.pi, np.pi, w)[()]
 
 
-def exp(theta: np.ndarray) -> np.ndarray:
+def rotation(theta: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 2, 2) of angles (...,)."""
     theta = np.asarray(theta, dtype=np.float64)
     c, s = np.cos(theta), np.sin(theta)
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
 
 
-def log(R: np.ndarray) -> np.ndarray:
+def angle(R: np.ndarray) -> np.ndarray:
+    """Angles (...,) in (-pi, pi] of rotation matrices (..., 2, 2)."""
     return np.arctan2(R[..., 1, 0], R[..., 0, 0])
 
 
-def minus(b: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """Right minus on angles: ``wrap(b - a)``."""
-    return wrap(np.asarray(b) - np.asarray(a))
+class _SO2(LieGroup):
+    name = "SO2"
+    dim = 1
+    point_shape = (2, 2)
+    wrap = staticmethod(wrap)
+    rotation = staticmethod(rotation)
+    angle = staticmethod(angle)
+
+    def exp(self, xi: np.ndarray) -> np.ndarray:
+        return rotation(np.asarray(xi, dtype=np.float64)[..., 0])
+
+    def log(self, R: np.ndarray) -> np.ndarray:
+        return angle(R)[..., None]
+
+    def minus(self, Y: np.ndarray, X: np.ndarray) -> np.ndarray:
+        return wrap(angle(Y) - angle(X))[..., None]
+
+    def inverse(self, R: np.ndarray) -> np.ndarray:
+        return np.swapaxes(R, -1, -2)
+
+    def adjoint(self, R: np.ndarray) -> np.ndarray:
+        return np.ones(np.shape(R)[:-2] + (1, 1))
+
+    def jr(self, xi: np.ndarray) -> np.ndarray:
+        return np.ones(np.shape(xi)[:-1] + (1, 1))
+
+    def jr_inv(self, xi: np.ndarray) -> np.ndarray:
+        return self.jr(xi)
+
+    def act(self, R: np.ndarray, p: np.ndarray) -> Jacobians:
+        """``y = R p``: ``J_R = R [1]x p``, ``J_p = R``."""
+        y = np.einsum("...ij,...j->...i", R, p)
+        return y, np.stack([-y[..., 1], y[..., 0]], -1)[..., None], np.asarray(R, np.float64)
+
+    def act_inv(self, R: np.ndarray, p: np.ndarray) -> Jacobians:
+        """``q = R^T p``: ``J_R = (q_y, -q_x)``, ``J_p = R^T``."""
+        Rt = np.swapaxes(R, -1, -2)
+        q = np.einsum("...ij,...j->...i", Rt, p)
+        return q, np.stack([q[..., 1], -q[..., 0]], -1)[..., None], Rt
+
+    def between(self, X: np.ndarray, Y: np.ndarray) -> Jacobians:
+        D = self.inverse(X) @ Y
+        return D, -np.ones(D.shape[:-2] + (1, 1)), eye(1, D.shape[:-2])
+
+
+SO2 = _SO2()

@@ -36,7 +36,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -44,6 +45,12 @@ import scipy.sparse.linalg as spla
 
 from agent.gbp.graph import FactorGraph
 from coordinator.baselines.normal_equations import NormalEquations
+from coordinator.runs.inproc import Swarm
+from coordinator.runs.mrclam import result
+from coordinator.runs.result import RunResult
+from coordinator.world.datasets.mrclam import PlanarDataset
+from coordinator.world.mrclam import MrclamConfig, MrclamScenario, load
+from coordinator.world.scenario import Estimates
 
 
 @dataclass(frozen=True)
@@ -97,7 +104,7 @@ class GraphProblem:
         for blk in graph.blocks.values():
             if blk.t.n == 0:
                 continue
-            if getattr(blk.ftype, "constant", False):
+            if blk.ftype.constant:
                 raise ValueError(
                     f"factor type {blk.ftype.name}: constant (window prior) factors are not "
                     "supported; build the graph without a sliding window"
@@ -127,7 +134,7 @@ class GraphProblem:
         for name, vs in self.graph.vars.items():
             n, k = vs.t.n, vs.space.dim
             o = self.offset[name]
-            out[name] = vs.space.retract(P[name], d[o : o + n * k].reshape(n, k)) if n else P[name]
+            out[name] = vs.space.plus(P[name], d[o : o + n * k].reshape(n, k)) if n else P[name]
         return out
 
     # ------------------------------------------------------------------ objective
@@ -220,3 +227,55 @@ def solve_graph(graph: FactorGraph, s: MapSettings | None = None) -> MapResult:
             break
     prob.store(P)
     return MapResult(cost0, cost, iterations, accepted, stop, time.perf_counter() - t0)
+
+
+def run_map(
+    cfg: MrclamConfig,
+    ds: PlanarDataset | None = None,
+    every: int = 10,
+    progress: Callable[[int, int], None] | None = None,
+    settings: MapSettings | None = None,
+    lag: int | None = None,
+) -> RunResult:
+    """The centralised reference on MR.CLAM: the batch MAP of the same factors over the whole
+    run (no window, nothing marginalised), solved from the current estimates every ``every``
+    steps and after the last (so that each solve starts near its minimum; from dead
+    reckoning over the whole run the DCS cost's local minima stop it higher).
+
+    ``lag = W`` reports each ``T_WB[k]`` as the first solve at or after step ``k + W`` had
+    it, as a window of ``W`` timesteps reports a pose when it leaves. ``settings`` default
+    to the run's DCS kernel. The results schema of a MR.CLAM run; ``map`` lists each solve's
+    counters. Measurements behind ``every``: ``docs/design/baselines.md``."""
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every!r}")
+    if lag is not None and lag < 1:
+        raise ValueError(f"lag must be >= 1 (or None), got {lag!r}")
+    t0 = time.perf_counter()
+    lagged: dict[int, np.ndarray] = {}  # k -> (N, 3, 3): T_WB[k] at the first solve >= k + lag
+    sc = MrclamScenario(load(cfg) if ds is None else ds, cfg)
+    swarm = Swarm.of(sc, cfg.settings, windowed=False)
+    gbp = cfg.settings
+    settings = settings or MapSettings(robust=gbp.robust, dcs_phi=gbp.dcs_phi)
+    solves = []
+    for t in range(1, sc.steps + 1):
+        swarm.sense()
+        if t % every == 0 or t == sc.steps:
+            res = solve_graph(swarm.graph, settings)
+            solves.append({"step": t} | asdict(res))
+            if lag is not None:
+                T_now = swarm.estimates().T_WB
+                for k in range(max(0, t - lag - every + 1), t - lag + 1):
+                    lagged.setdefault(k, T_now[:, k].copy())
+        if progress is not None:
+            progress(t, sc.steps)
+    est = swarm.estimates()
+    if lagged:
+        T_WB = est.T_WB.copy()
+        for k, T in lagged.items():
+            T_WB[:, k] = T
+        est = Estimates(T_WB, est.T_BS, est.t_BM)
+    out = result(cfg, sc, est, swarm.initial(), [], time.perf_counter() - t0, {}, "inproc")
+    out.config |= {"solver": "map", "map_every": every, "map_lag": lag}
+    out.history = [{"step": sc.steps, "metrics": out.final}]
+    out.extra["map"] = solves
+    return out

@@ -1,67 +1,38 @@
 """Distributed block Gauss-Seidel (GS) and successive over-relaxation (SOR) over the robots.
 
-The baselines of the paper's Fig. 4 (left), after Choudhary et al., "Distributed mapping with
-privacy and communication constraints: lightweight algorithms and object-based models" (IJRR
-2017), generalised from their linear (two-stage, chordal) pose-graph subproblems to the full
-non-linear graph GBP solves.
-
-The graph is the one :class:`agent.robot.Robot` builds and :func:`coordinator.baselines.lm.
-build_problem` hands to GTSAM: the same variables, factor types (their ``linearise``), noise
-models (information matrices) and, when ``robust``, the same DCS weight ``s^2`` with
-``s = min(1, 2 Phi / (Phi + E))`` (applied as an iteratively re-weighted least-squares weight,
-frozen at the linearisation point). The whole graph is given from the start (batch), as in
-the paper's comparison.
-
-Blocks and schedule. Robot ``i``'s block is its own variables: ``T_WB[t]``, ``T_BS``, ``t_BM``,
-``T_WS[t]``, ``t_WM[t]``. One iteration is one ordered sweep over the robots ``0..N-1`` (the
-paper "favours GS and SOR by counting each iteration as an ordered sweep"). Robot ``i``
-linearises every factor that touches its block (its own factors and the range-bearing factors
-of peers observing its markers) at the current estimates, the other robots' variables held
-fixed at their latest values (already updated ones from this sweep: Gauss-Seidel), builds the
-local normal equations ``H d = -g`` over its block (``scipy.sparse``), and takes a damped
-Gauss-Newton step ``(H + mu diag(H)) d = -g``. The relaxed step ``X <- X (+) omega d`` is
-accepted if the cost of the factors touching the block does not rise (with the others fixed,
-that is the change of the global cost); otherwise ``mu`` grows tenfold and the robot tries
-again (at most ``max_tries`` times, then it keeps its estimate for this sweep); on success
-``mu`` shrinks tenfold. ``omega = 1`` is block GS, ``omega > 1`` block SOR: the update
-``x <- (1 - omega) x + omega x_GS`` of Choudhary et al.'s DSOR, on the manifold.
-
-The relaxation factor. Choudhary et al.'s reference implementation (github.com/CogRob/
-distributed-mapper, ``DistributedMapper.h`` and ``scripts/runDistributedMapper.cpp``) sets
-``gamma = 1.0`` by default, documents DSOR as "incUpdate, gamma != 1" with the update
-``(1 - gamma) x + gamma x_new``, and their paper recommends the Distributed Gauss-Seidel
-method, i.e. ``gamma = 1``. With ``gamma = 1`` SOR *is* GS, so that value cannot be the one
-behind a separate SOR curve in the paper's Fig. 4, and the text of the IJRR paper on its
-choice of ``gamma`` could not be retrieved here (only its abstract). :data:`SOR_OMEGA` is
-therefore an explicit, documented choice rather than a quoted one: see its comment.
+The baselines of the paper's Fig. 4 (left), after Choudhary et al. (IJRR 2017), on the full
+non-linear graph the robots build (the same factor types, information and, when
+``robust``, DCS weight, frozen at the linearisation point). One iteration is one ordered
+sweep over the robots ``0..N-1``: robot ``i`` linearises every factor touching its block at
+the current estimates, the others held at their latest values (Gauss-Seidel), and takes a
+damped Gauss-Newton step ``(H + mu diag(H)) d = -g``, relaxed ``X <- X (+) omega d``,
+accepted if the cost of the factors touching the block does not rise (else ``mu`` grows
+tenfold and it tries again). ``omega = 1`` is block GS, ``omega > 1`` block SOR. The choice
+of :data:`SOR_OMEGA` and what Choudhary et al.'s code does: ``docs/design/baselines.md``.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from agent import factors as F
-from agent.factors.base import FactorType
-from agent.gbp.spaces import SE3
-from agent.robot import info
+from agent.gbp import keys
+from agent.gbp.factor import FactorType
+from agent.gbp.graph import FactorGraph
 from coordinator.baselines.normal_equations import NormalEquations
-from coordinator.metrics import metrics
-from coordinator.sim import initial_estimates
-from coordinator.world import Sensing, World
+from coordinator.runs.inproc import Swarm
 
 GS_OMEGA = 1.0  # block Gauss-Seidel (Choudhary et al.'s DGS, their default gamma = 1.0)
 SOR_OMEGA = 1.5
-"""Block SOR's over-relaxation. Choudhary et al.'s verifiable value is ``gamma = 1`` (which
-makes SOR equal GS, see the module docstring); SOR needs ``1 < omega < 2`` to converge on a
-positive-definite system, and 1.5 is the middle of that interval. ``experiments.fig4``
-records the value it used and takes ``--omega`` to change it."""
+"""Block SOR's over-relaxation: the middle of the interval ``1 < omega < 2`` where SOR
+converges on a positive-definite system (Choudhary et al.'s verifiable value, 1, makes SOR
+equal GS). ``experiments.fig4`` records the value it used and takes ``--omega``."""
 
 
 BLOCKS = ("robot", "variable")
@@ -70,9 +41,7 @@ BLOCKS = ("robot", "variable")
 @dataclass(frozen=True)
 class GSSettings:
     omega: float = GS_OMEGA
-    calib: bool = True
     robust: bool = False
-    calib_sigma: float = 1e-3
     dcs_phi: float = 10.0
     mu_init: float = 1e-4  # Marquardt damping, relative to diag(H)
     mu_factor: float = 10.0
@@ -92,191 +61,91 @@ class GSSettings:
 
 @dataclass
 class _Batch:
-    """All instances of one factor type: per slot the variable rows (into the pose or the
-    point table), information matrices and constants."""
+    """All instances of one factor type of the graph: per slot the variable rows, the
+    information matrices and constants."""
 
     ftype: FactorType
-    rows: list[list[int]] = field(default_factory=list)
-    L: list[np.ndarray] = field(default_factory=list)
-    consts: dict[str, list[np.ndarray]] = field(default_factory=dict)
-    # filled by finalise()
-    slot_rows: list[np.ndarray] = field(default_factory=list)
-    L_arr: np.ndarray | None = None
-    c_arr: dict[str, np.ndarray] = field(default_factory=dict)
-
-    def add(self, rows: list[int], L: np.ndarray, **consts: np.ndarray) -> None:
-        self.rows.append(rows)
-        self.L.append(np.asarray(L, dtype=np.float64))
-        for k, v in consts.items():
-            self.consts.setdefault(k, []).append(np.asarray(v, dtype=np.float64))
-
-    def finalise(self) -> None:
-        k = len(self.ftype.slots)
-        r = np.array(self.rows, dtype=np.int64).reshape(-1, k)
-        self.slot_rows = [r[:, s] for s in range(k)]
-        m = self.ftype.res_dim
-        self.L_arr = np.stack(self.L) if self.L else np.zeros((0, m, m))
-        self.c_arr = {name: np.stack(v) for name, v in self.consts.items()}
+    slot_rows: list[np.ndarray]
+    L_arr: np.ndarray
+    c_arr: dict[str, np.ndarray]
 
 
 class BlockProblem:
-    """The batch graph as numpy tables, with each robot's block and the factors touching it.
+    """The robots' whole graph, with each robot's block and the factors touching it.
 
-    Variables live in two tables: poses (SE(3), 6-dof) and points (R^3). ``owner`` says which
-    robot each row belongs to; each robot's own rows get offsets in its local tangent vector
-    (poses first, then points).
+    The estimates are the graph's own variable tables (``X[group]``, updated in place). Robot
+    ``i``'s block is its variables (:func:`agent.gbp.keys.var_owner`); its local tangent
+    vector holds them group by group, in table order.
     """
 
-    def __init__(
-        self,
-        world: World,
-        sensing: list[list[Sensing]],
-        calib: bool = True,
-        calib_sigma: float = 1e-3,
-    ) -> None:
-        n, T = world.n, len(sensing)
-        self.n, self.T, self.calib = n, T, calib
-        T_WB0, T_BS0, t_BM0 = initial_estimates(world, sensing)
-        self.T_BS0, self.t_BM0 = T_BS0, t_BM0
-        poses: list[np.ndarray] = []
-        points: list[np.ndarray] = []
-        pose_owner: list[int] = []
-        point_owner: list[int] = []
-
-        def pose(i: int, X: np.ndarray) -> int:
-            poses.append(np.asarray(X, dtype=np.float64))
-            pose_owner.append(i)
-            return len(poses) - 1
-
-        def point(i: int, x: np.ndarray) -> int:
-            points.append(np.asarray(x, dtype=np.float64))
-            point_owner.append(i)
-            return len(points) - 1
-
+    def __init__(self, graph: FactorGraph) -> None:
+        self.graph = graph
+        self.groups = {name: vs.space for name, vs in graph.vars.items()}
+        self.X = {name: vs.t["point"] for name, vs in graph.vars.items()}
+        owner = {name: keys.var_owner(vs.t["key"]) for name, vs in graph.vars.items()}
+        n = int(max((int(o.max()) for o in owner.values() if len(o)), default=-1)) + 1
+        self.n, self.owner = n, owner
         self.batches: dict[str, _Batch] = {}
-
-        def batch(ft: FactorType) -> _Batch:
-            return self.batches.setdefault(ft.name, _Batch(ft))
-
-        L6 = info(np.full(6, calib_sigma))
-        L3 = info(np.full(3, calib_sigma))
-        self.wb = np.zeros((n, T + 1), dtype=np.int64)
-        self.bs = np.full(n, -1, dtype=np.int64)
-        self.bm = np.full(n, -1, dtype=np.int64)
-        for i, s in enumerate(world.starts):
-            self.wb[i, 0] = pose(i, T_WB0[i, 0])
-            batch(F.POSE_PRIOR_3D).add([self.wb[i, 0]], info(s.start_sigma), Z=s.start_pose)
-            if calib:
-                self.bs[i] = pose(i, T_BS0[i])
-                self.bm[i] = point(i, t_BM0[i])
-                batch(F.SENSOR_PRIOR_3D).add([self.bs[i]], info(s.sensor_sigma), Z=s.sensor_calib)
-                batch(F.MARKER_PRIOR_3D).add([self.bm[i]], info(s.marker_sigma), z=s.marker_calib)
-        wm: dict[tuple[int, int], int] = {}
-        for t in range(1, T + 1):  # markers first: observers refer to them
-            for i in range(n):
-                s = sensing[t - 1][i]
-                if s.observed_by:
-                    X = T_WB0[i, t]
-                    wm[(i, t)] = point(i, X[:3, :3] @ t_BM0[i] + X[:3, 3])
-        for t in range(1, T + 1):
-            for i in range(n):
-                s = sensing[t - 1][i]
-                if s.robot != i or s.step != t or s.odometry is None:
-                    raise ValueError(f"sensing[{t - 1}][{i}] is not robot {i}'s step {t}")
-                X = T_WB0[i, t]
-                self.wb[i, t] = pose(i, X)
-                batch(F.ODOMETRY_3D).add(
-                    [self.wb[i, t - 1], self.wb[i, t]], info(s.odometry.sigma), Z=s.odometry.T
-                )
-                if s.observations:
-                    ws = pose(i, X @ T_BS0[i])
-                    if calib:
-                        batch(F.SENSOR_CALIB_3D).add([ws, self.wb[i, t], self.bs[i]], L6)
-                    else:
-                        batch(F.SENSOR_CALIB_FIXED_3D).add([ws, self.wb[i, t]], L6, T_BS=T_BS0[i])
-                    for o in sorted(s.observations, key=lambda o: o.target):
-                        batch(F.RANGE_BEARING_3D).add([ws, wm[(o.target, t)]], info(o.sigma), z=o.z)
-                if s.observed_by:
-                    m = wm[(i, t)]
-                    if calib:
-                        batch(F.MARKER_CALIB_3D).add([m, self.wb[i, t], self.bm[i]], L3)
-                    else:
-                        batch(F.MARKER_CALIB_FIXED_3D).add([m, self.wb[i, t]], L3, t_BM=t_BM0[i])
-        self.P = np.stack(poses)
-        self.Q = np.stack(points) if points else np.zeros((0, 3))
-        self.pose_owner = np.array(pose_owner, dtype=np.int64)
-        self.point_owner = np.array(point_owner, dtype=np.int64)
-        for b in self.batches.values():
-            b.finalise()
+        for name, blk in graph.blocks.items():
+            t = blk.t
+            slots = enumerate(blk.ftype.slots)
+            rows = [graph.edges[g.name].t["var"][t["edges"][:, k]] for k, g in slots]
+            if any((r < 0).any() for r in rows):
+                raise ValueError(f"factor type {name}: a slot's variable is not in the graph")
+            self.batches[name] = _Batch(
+                blk.ftype, rows, t["L"], {k: t["c_" + k] for k in blk.ftype.consts}
+            )
         # local layout of each robot's block
-        self.pose_off = np.full(len(self.P), -1, dtype=np.int64)
-        self.point_off = np.full(len(self.Q), -1, dtype=np.int64)
-        self.own_poses: list[np.ndarray] = []
-        self.own_points: list[np.ndarray] = []
+        self.off = {name: np.full(len(o), -1, dtype=np.int64) for name, o in owner.items()}
+        self.own: list[dict[str, np.ndarray]] = []
         self.dim = np.zeros(n, dtype=np.int64)
         for i in range(n):
-            ps = np.flatnonzero(self.pose_owner == i)
-            qs = np.flatnonzero(self.point_owner == i)
-            self.pose_off[ps] = 6 * np.arange(len(ps))
-            self.point_off[qs] = 6 * len(ps) + 3 * np.arange(len(qs))
-            self.own_poses.append(ps)
-            self.own_points.append(qs)
-            self.dim[i] = 6 * len(ps) + 3 * len(qs)
+            base = 0
+            own = {}
+            for name, o in owner.items():
+                rows = np.flatnonzero(o == i)
+                d = self.groups[name].dim
+                self.off[name][rows] = base + d * np.arange(len(rows))
+                base += d * len(rows)
+                own[name] = rows
+            self.own.append(own)
+            self.dim[i] = base
         # factors touching each robot's block, per batch
         self.touch: list[dict[str, np.ndarray]] = [{} for _ in range(n)]
         for name, b in self.batches.items():
-            owners = [
-                self._owner(sp_, r) for sp_, r in zip(b.ftype.slots, b.slot_rows, strict=True)
-            ]
+            owners = [owner[g.name][r] for g, r in zip(b.ftype.slots, b.slot_rows, strict=True)]
             for i in range(n):
-                hit = np.logical_or.reduce([o == i for o in owners])
-                idx = np.flatnonzero(hit)
+                idx = np.flatnonzero(np.logical_or.reduce([o == i for o in owners]))
                 if len(idx):
                     self.touch[i][name] = idx
 
-    def _owner(self, space, rows: np.ndarray) -> np.ndarray:
-        return self.pose_owner[rows] if space is SE3 else self.point_owner[rows]
-
-    def _offsets(self, space, rows: np.ndarray) -> np.ndarray:
-        return self.pose_off[rows] if space is SE3 else self.point_off[rows]
-
-    def points_of(self, space, rows: np.ndarray, P: np.ndarray, Q: np.ndarray) -> np.ndarray:
-        return P[rows] if space is SE3 else Q[rows]
-
-    def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        T_WB = self.P[self.wb]
-        if self.calib:
-            return T_WB, self.P[self.bs], self.Q[self.bm]
-        return T_WB, self.T_BS0.copy(), self.t_BM0.copy()
-
 
 def _linearise(
-    prob: BlockProblem, b: _Batch, idx: np.ndarray, P: np.ndarray, Q: np.ndarray
+    prob: BlockProblem, b: _Batch, idx: np.ndarray, X: dict[str, np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray]:
-    X = [prob.points_of(s, r[idx], P, Q) for s, r in zip(b.ftype.slots, b.slot_rows, strict=True)]
-    return b.ftype.linearise(X, {k: v[idx] for k, v in b.c_arr.items()})
+    pts = [X[g.name][r[idx]] for g, r in zip(b.ftype.slots, b.slot_rows, strict=True)]
+    return b.ftype.linearise(pts, {k: v[idx] for k, v in b.c_arr.items()})
 
 
 def normal_equations(
     prob: BlockProblem,
     items: dict[str, np.ndarray],
-    P: np.ndarray,
-    Q: np.ndarray,
+    X: dict[str, np.ndarray],
     s: GSSettings,
-    offsets: Callable[[Any, np.ndarray], np.ndarray],
+    offsets: Callable[[str, np.ndarray], np.ndarray],
     dim: int,
 ) -> tuple[sp.csc_matrix, np.ndarray, dict[str, np.ndarray], float]:
     """Gauss-Newton normal equations ``H d = -g`` of the factors ``items`` (factor name ->
-    instance indices) at the estimates ``P, Q``: ``H = sum J^T W J``, ``g = sum J^T W r``
-    with ``W = w L`` (``w`` the frozen DCS weight when robust). ``offsets(space, rows)`` places
-    each slot's variable in the ``dim``-long tangent vector, ``-1`` for a variable held fixed.
-    Returns ``(H, g, weights, cost)`` with ``cost = sum w r^T L r``."""
+    instance indices) at the estimates ``X``: ``H = sum J^T W J``, ``g = sum J^T W r``
+    with ``W = w L`` (``w`` the frozen DCS weight when robust). ``offsets(group, rows)``
+    places each slot's variable in the ``dim``-long tangent vector, ``-1`` for a variable
+    held fixed. Returns ``(H, g, weights, cost)`` with ``cost = sum w r^T L r``."""
     ne = NormalEquations(dim)
     weights: dict[str, np.ndarray] = {}
     cost = 0.0
     for name, idx in items.items():
         b = prob.batches[name]
-        r, J = _linearise(prob, b, idx, P, Q)
+        r, J = _linearise(prob, b, idx, X)
         L = b.L_arr[idx]
         E = np.einsum("ni,nij,nj->n", r, L, r)
         w = np.ones_like(E)
@@ -284,8 +153,8 @@ def normal_equations(
             w = np.minimum(1.0, 2.0 * s.dcs_phi / (s.dcs_phi + E)) ** 2
         weights[name] = w
         cost += float(np.sum(w * E))
-        offs = [offsets(sp_, b.slot_rows[k][idx]) for k, sp_ in enumerate(b.ftype.slots)]
-        ne.add(r, J, w[:, None, None] * L, offs, [sp_.dim for sp_ in b.ftype.slots])
+        offs = [offsets(g.name, b.slot_rows[k][idx]) for k, g in enumerate(b.ftype.slots)]
+        ne.add(r, J, w[:, None, None] * L, offs, [g.dim for g in b.ftype.slots])
     return ne.H(), ne.g, weights, cost
 
 
@@ -298,12 +167,12 @@ class BlockSolver:
         self.accepted = 0
         self.rejected = 0
 
-    def _cost(self, i: int, P: np.ndarray, Q: np.ndarray, weights: dict[str, np.ndarray]) -> float:
+    def _cost(self, i: int, X: dict[str, np.ndarray], weights: dict[str, np.ndarray]) -> float:
         prob = self.prob
         c = 0.0
         for name, idx in prob.touch[i].items():
             b = prob.batches[name]
-            r, _ = _linearise(prob, b, idx, P, Q)
+            r, _ = _linearise(prob, b, idx, X)
             L = b.L_arr[idx]
             c += float(np.sum(weights[name] * np.einsum("ni,nij,nj->n", r, L, r)))
         return c
@@ -313,13 +182,13 @@ class BlockSolver:
         prob, s = self.prob, self.s
         D = int(prob.dim[i])
 
-        def local(space, rows: np.ndarray) -> np.ndarray:  # noqa: ANN001
-            return np.where(prob._owner(space, rows) == i, prob._offsets(space, rows), -1)
+        def local(group: str, rows: np.ndarray) -> np.ndarray:
+            return np.where(prob.owner[group][rows] == i, prob.off[group][rows], -1)
 
-        H, g, weights, cost0 = normal_equations(prob, prob.touch[i], prob.P, prob.Q, s, local, D)
+        H, g, weights, cost0 = normal_equations(prob, prob.touch[i], prob.X, s, local, D)
         diag = H.diagonal().copy()
         diag[diag <= 0] = 1.0
-        ps, qs = prob.own_poses[i], prob.own_points[i]
+        own = prob.own[i]
         for _ in range(s.max_tries):
             A = H + sp.diags(self.mu[i] * diag, format="csc")
             d = spla.spsolve(A, -g)
@@ -327,16 +196,15 @@ class BlockSolver:
                 self.mu[i] *= s.mu_factor
                 continue
             d = s.omega * d
-            P, Q = prob.P.copy(), prob.Q.copy()
-            if len(ps):
-                dp = d[prob.pose_off[ps][:, None] + np.arange(6)]
-                P[ps] = SE3.retract(prob.P[ps], dp)
-            if len(qs):
-                Q[qs] = prob.Q[qs] + d[prob.point_off[qs][:, None] + np.arange(3)]
-            cost1 = self._cost(i, P, Q, weights)
-            if cost1 <= cost0:
-                prob.P[ps] = P[ps]
-                prob.Q[qs] = Q[qs]
+            X = {name: x.copy() for name, x in prob.X.items()}
+            for name, rows in own.items():
+                if len(rows):
+                    grp = prob.groups[name]
+                    step = d[prob.off[name][rows][:, None] + np.arange(grp.dim)]
+                    X[name][rows] = grp.plus(prob.X[name][rows], step)
+            if self._cost(i, X, weights) <= cost0:
+                for name, rows in own.items():
+                    prob.X[name][rows] = X[name][rows]
                 self.mu[i] = max(s.mu_min, self.mu[i] / s.mu_factor)
                 self.accepted += 1
                 return True
@@ -352,37 +220,26 @@ class BlockSolver:
 class LinearBlockSolver:
     """Choudhary et al.'s distributed Gauss-Seidel / SOR: one linearisation, linear sweeps.
 
-    Their pose stage is a single Gauss-Newton step whose linear system is solved by block
-    sweeps. Here the whole graph is linearised once at the initial guess (dead reckoning,
-    factory calibration), ``H d = -g``, and sweep ``k`` updates the blocks in order (robot
-    ``0``'s first),
-
-        ``d_b <- (1 - omega) d_b + omega H_bb^-1 (-g_b - sum_{c != b} H_bc d_c)``
-
-    with the latest ``d_c`` of every other block. The estimate after a sweep is ``X_0 (+) d``.
-    The sweeps converge to the Gauss-Newton step, not to the non-linear optimum.
-
-    ``blocks = "robot"``: one block per robot (its whole trajectory and calibration, solved
-    exactly). ``blocks = "variable"``: one block per variable (a 6-dof pose or a point), the
-    robots still taking their turns in order: the block Gauss-Seidel of Bertsekas and
-    Tsitsiklis at the granularity of the factor graph.
-
-    One sweep in closed form: with ``D`` the block diagonal of ``H`` and ``L``, ``U`` its
-    strictly lower and upper block triangles, ``(D + omega L) d' = -omega g + ((1 - omega) D -
-    omega U) d``; ``D + omega L`` is factorised once."""
+    The whole graph is linearised once at the initial guess, ``H d = -g``, and sweep ``k``
+    updates the blocks in order (robot ``0``'s first),
+    ``d_b <- (1 - omega) d_b + omega H_bb^-1 (-g_b - sum_{c != b} H_bc d_c)``; the estimate
+    after a sweep is ``X_0 (+) d`` (the sweeps converge to the Gauss-Newton step). In closed
+    form, with ``D``, ``L``, ``U`` the block diagonal and strict triangles of ``H``:
+    ``(D + omega L) d' = -omega g + ((1 - omega) D - omega U) d``, ``D + omega L`` factorised
+    once. ``blocks = "robot"``: one block per robot; ``"variable"``: one per variable."""
 
     def __init__(self, prob: BlockProblem, s: GSSettings) -> None:
         self.prob, self.s = prob, s
         base = np.concatenate([[0], np.cumsum(prob.dim)])
         self.base = base
 
-        def glob(space, rows: np.ndarray) -> np.ndarray:  # noqa: ANN001
-            return base[prob._owner(space, rows)] + prob._offsets(space, rows)
+        def glob(group: str, rows: np.ndarray) -> np.ndarray:
+            return base[prob.owner[group][rows]] + prob.off[group][rows]
 
         every = {name: np.arange(len(b.L_arr)) for name, b in prob.batches.items()}
-        self.P0, self.Q0 = prob.P.copy(), prob.Q.copy()
+        self.X0 = {name: x.copy() for name, x in prob.X.items()}
         n_dof = int(base[-1])
-        H, self.g, _, _ = normal_equations(prob, every, self.P0, self.Q0, s, glob, n_dof)
+        H, self.g, _, _ = normal_equations(prob, every, self.X0, s, glob, n_dof)
         self.H = H.tocsr()
         self.block_of = self._partition(s.blocks)
         self.n_blocks = int(self.block_of.max()) + 1 if len(self.block_of) else 0
@@ -401,16 +258,15 @@ class LinearBlockSolver:
         self.accepted = self.rejected = 0  # no line search: every update is taken
 
     def _partition(self, blocks: str) -> np.ndarray:
-        """Block index of every scalar unknown, increasing in sweep order (robot ``i``'s
-        tangent vector is its poses, 6 entries each, then its points, 3 each)."""
+        """Block index of every scalar unknown, increasing in sweep order."""
         prob = self.prob
         if blocks == "robot":
             return np.repeat(np.arange(prob.n), prob.dim)
         sizes = [
             np.concatenate(
-                [np.full(len(prob.own_poses[i]), 6), np.full(len(prob.own_points[i]), 3)]
+                [np.full(len(rows), prob.groups[name].dim) for name, rows in own.items()]
             )
-            for i in range(prob.n)
+            for own in prob.own
         ]
         sizes_all = np.concatenate(sizes).astype(np.int64)
         return np.repeat(np.arange(len(sizes_all)), sizes_all)
@@ -422,46 +278,40 @@ class LinearBlockSolver:
 
     def _apply(self) -> None:
         prob, d = self.prob, self.d
-        for i in range(prob.n):
-            ps, qs = prob.own_poses[i], prob.own_points[i]
+        for i, own in enumerate(prob.own):
             lo = self.base[i]
-            if len(ps):
-                dp = d[lo + prob.pose_off[ps][:, None] + np.arange(6)]
-                prob.P[ps] = SE3.retract(self.P0[ps], dp)
-            if len(qs):
-                prob.Q[qs] = self.Q0[qs] + d[lo + prob.point_off[qs][:, None] + np.arange(3)]
+            for name, rows in own.items():
+                if len(rows):
+                    grp = prob.groups[name]
+                    step = d[lo + prob.off[name][rows][:, None] + np.arange(grp.dim)]
+                    prob.X[name][rows] = grp.plus(self.X0[name][rows], step)
 
 
 def solve_block(
-    world: World,
-    sensing: list[list[Sensing]],
+    swarm: Swarm,
     sweeps: int,
     settings: GSSettings | None = None,
     on_sweep: Callable[[int, BlockProblem], None] | None = None,
 ) -> dict[str, Any]:
-    """Run ``sweeps`` ordered sweeps of block GS (``omega = 1``) or SOR on the whole graph.
+    """Run ``sweeps`` ordered sweeps of block GS (``omega = 1``) or SOR on the swarm's whole
+    graph (built without iterating; its estimates are updated).
 
     ``on_sweep(k, problem)`` is called after sweep ``k`` (1-based) and once before the first
-    with ``k = 0``. Returns the final estimates, per-sweep metrics against the ground truth
-    (``history[k]`` after sweep ``k``, ``history[0]`` the initial guess) and counters."""
+    with ``k = 0``. Returns per-sweep metrics against the ground truth (``history[k]`` after
+    sweep ``k``, ``history[0]`` the initial guess) and counters."""
     s = settings or GSSettings()
     t0 = time.perf_counter()
-    prob = BlockProblem(world, sensing, s.calib, s.calib_sigma)
+    prob = BlockProblem(swarm.graph)
     solver = BlockSolver(prob, s) if s.relinearise else LinearBlockSolver(prob, s)
-    gt = world.truth()
-    history = [metrics(*prob.estimates(), *gt)]
+    history = [swarm.metrics()]
     if on_sweep is not None:
         on_sweep(0, prob)
     for k in range(1, sweeps + 1):
         solver.sweep()
-        history.append(metrics(*prob.estimates(), *gt))
+        history.append(swarm.metrics())
         if on_sweep is not None:
             on_sweep(k, prob)
-    T_WB, T_BS, t_BM = prob.estimates()
     return {
-        "T_WB": T_WB,
-        "T_BS": T_BS,
-        "t_BM": t_BM,
         "history": history,
         "accepted": solver.accepted,
         "rejected": solver.rejected,

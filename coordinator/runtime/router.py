@@ -3,11 +3,9 @@
     python -m coordinator.router --listen tcp/0.0.0.0:7447 [--connect tcp/other:7447 ...]
     python -m coordinator.router --health [--endpoint tcp/127.0.0.1:7447]
 
-The configuration is written out in full rather than left to Zenoh's defaults (which listen
-on every interface and scout by UDP multicast): router mode, multicast scouting and gossip
-off, shared memory off (so that netem impairments on the sockets are never bypassed), the
-listen and connect endpoints given here. Other routers given with --connect are retried in
-the background until they answer.
+The configuration is the swarm's one session configuration (:mod:`agent.session`) in router
+mode with the listen and connect endpoints given here; other routers given with --connect
+are retried in the background until they answer.
 
 Logs are JSON lines on stdout: "router up" with the endpoints and the router's id, one line
 per client/peer/router session opened or closed, and "router down". The process runs until
@@ -29,6 +27,8 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+from agent.session import tcp_address, zenoh_config
+
 DEFAULT_ENDPOINT = "tcp/0.0.0.0:7447"
 DEFAULT_HEALTH_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -40,67 +40,10 @@ def log(event: str, **fields: Any) -> None:
     sys.stdout.flush()
 
 
-def router_config_dict(
-    listen: Sequence[str],
-    connect: Sequence[str] = (),
-    *,
-    lease_ms: int | None = None,
-) -> dict[str, Any]:
-    """The router's full Zenoh configuration as a plain dict (JSON-serialisable)."""
-    conf: dict[str, Any] = {
-        "mode": "router",
-        "listen": {"endpoints": list(listen)},
-        "connect": {
-            "endpoints": list(connect),
-            # Other routers may start after us: keep retrying in the background.
-            "exit_on_failure": False,
-            "timeout_ms": -1,
-        },
-        "scouting": {
-            "multicast": {"enabled": False},
-            "gossip": {"enabled": False},
-        },
-        "transport": {"shared_memory": {"enabled": False}},
-    }
-    if lease_ms is not None:
-        conf["transport"]["link"] = {"tx": {"lease": int(lease_ms)}}
-    return conf
-
-
-def router_config(
-    listen: Sequence[str],
-    connect: Sequence[str] = (),
-    *,
-    lease_ms: int | None = None,
-):  # -> zenoh.Config
-    import zenoh
-
-    return zenoh.Config.from_json5(
-        json.dumps(router_config_dict(listen, connect, lease_ms=lease_ms))
-    )
-
-
-def parse_tcp_endpoint(endpoint: str) -> tuple[str, int]:
-    """'tcp/HOST:PORT' (HOST may be [v6]) -> (host, port). Wildcards map to loopback."""
-    proto, sep, addr = endpoint.partition("/")
-    if not sep or proto != "tcp":
-        raise ValueError(f"not a tcp endpoint: {endpoint!r}")
-    addr = addr.split("#", 1)[0].split("?", 1)[0]  # drop endpoint metadata/config
-    host, sep, port_s = addr.rpartition(":")
-    if not sep or not port_s.isdigit():
-        raise ValueError(f"endpoint has no port: {endpoint!r}")
-    host = host.strip("[]")
-    if host in ("", "0.0.0.0"):
-        host = "127.0.0.1"
-    elif host == "::":
-        host = "::1"
-    return host, int(port_s)
-
-
 def health(endpoint: str, timeout: float = 1.0) -> int:
     """0 if the endpoint accepts a TCP connection within `timeout`, else 1."""
     try:
-        host, port = parse_tcp_endpoint(endpoint)
+        host, port = tcp_address(endpoint)
         with socket.create_connection((host, port), timeout=timeout):
             return 0
     except (OSError, ValueError) as exc:
@@ -122,7 +65,7 @@ def run(listen: Sequence[str], connect: Sequence[str], lease_ms: int | None = No
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     session = None
     try:
-        conf = router_config(listen, connect, lease_ms=lease_ms)
+        conf = zenoh_config("router", connect, listen, lease_ms=lease_ms)
         session = zenoh.open(conf)
 
         def on_transport(event: Any) -> None:  # runs on a zenoh thread

@@ -7,10 +7,12 @@ knows the truth; robots only ever see the noisy quantities it hands out:
 - factory calibration ``T_BS (+) n_S`` (0.05 m, 5 deg) and ``t_BM + n_M`` (0.05 m);
 - odometry ``Z = (T_WB[t-1]^-1 T_WB[t]) Exp(n)`` with per-axis sigma 0.01 m per metre
   travelled and ``1 deg / 90 deg`` of the step's rotation angle split over three axes;
-- observations (r, azimuth, elevation) of the marker of up to three closest robots whose
-  marker lies within +-60 deg azimuth and elevation of the observer's sensor, decided on
-  the noise-free geometry; noise (0.05 m, 5 deg, 5 deg); a fraction may be replaced by
-  uniform outliers over the sensor's measurement space.
+- observations of the marker of up to three closest robots whose marker lies within
+  +-60 deg azimuth and elevation of the observer's sensor, decided on the noise-free
+  geometry, with the run's measurement model (``sensor``, :mod:`agent.measurements`:
+  range-bearing (r, azimuth, elevation) by default, noise (0.05 m, 5 deg, 5 deg); range-only
+  (r), 0.05 m); a fraction may be replaced by uniform outliers over the model's measurement
+  space.
 
 Motion per step: translation U(0, 1) m per axis and rotation U(-pi, pi) rad per axis
 (read as radians, see DESIGN.md), both in the body frame: ``T[t] = T[t-1] [R_inc, t_inc]``
@@ -23,7 +25,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.lie import se3, so3
+import protocol as P
+from agent.lie import SE3, SO3
+from agent.measurements import model
+from coordinator.world.scenario import Estimates, dead_reckoning
 
 DEG = np.pi / 180.0
 
@@ -55,6 +60,7 @@ class WorldConfig:
     outliers: float = 0.0
     extrinsic_t_m: float = 0.2  # ground-truth extrinsic translations ~ U(-x, x) per axis
     same_extrinsics: bool = False  # all robots share one ground-truth extrinsic (Fig. 2)
+    sensor: str = "range-bearing"  # the measurement model of inter-robot observations
     noise: NoiseConfig = field(default_factory=NoiseConfig)
 
     def __post_init__(self) -> None:
@@ -66,55 +72,7 @@ class WorldConfig:
             raise ValueError(f"outliers must be in [0, 1], got {self.outliers}")
         if self.max_observed < 0:
             raise ValueError(f"max_observed must be >= 0, got {self.max_observed}")
-
-
-@dataclass(frozen=True)
-class Odometry:
-    T: np.ndarray  # (4, 4) measured relative motion B[t-1] -> B[t]
-    sigma: np.ndarray  # (6,) [t, t, t, r, r, r]
-
-
-@dataclass(frozen=True)
-class Observation:
-    target: int
-    z: np.ndarray  # (3,) range, azimuth, elevation
-    sigma: np.ndarray  # (3,)
-    outlier: bool = False
-
-
-@dataclass(frozen=True)
-class LandmarkObservation:
-    """Planar range-bearing ``z`` (r, bearing) of a landmark at the known position ``xy``."""
-
-    landmark: int
-    xy: np.ndarray  # (2,)
-    z: np.ndarray  # (2,)
-    sigma: np.ndarray  # (2,)
-
-
-@dataclass(frozen=True)
-class Sensing:
-    """What one robot learns at one step."""
-
-    robot: int
-    step: int
-    odometry: Odometry | None
-    observations: list[Observation]
-    observed_by: list[int]
-    landmarks: list[LandmarkObservation] = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class RobotStart:
-    """What a robot is told when it joins: its prior knowledge."""
-
-    robot: int
-    start_pose: np.ndarray
-    start_sigma: np.ndarray
-    sensor_calib: np.ndarray
-    sensor_sigma: np.ndarray
-    marker_calib: np.ndarray
-    marker_sigma: np.ndarray
+        model(self.sensor)  # ValueError naming the model and the known ones
 
 
 def euler_zyx(a: np.ndarray) -> np.ndarray:
@@ -125,11 +83,12 @@ def euler_zyx(a: np.ndarray) -> np.ndarray:
     ey[..., 1] = a[..., 1]
     ez = np.zeros(a.shape)
     ez[..., 2] = a[..., 2]
-    return so3.exp(ez) @ so3.exp(ey) @ so3.exp(ex)
+    return SO3.exp(ez) @ SO3.exp(ey) @ SO3.exp(ex)
 
 
 def range_bearing(p: np.ndarray) -> np.ndarray:
-    """(r, azimuth, elevation) of points p (..., 3) in the sensor frame."""
+    """(r, azimuth, elevation) of points p (..., 3) in the sensor frame: the geometry that
+    decides who sees whom."""
     rxy = np.hypot(p[..., 0], p[..., 1])
     return np.stack(
         [np.linalg.norm(p, axis=-1), np.arctan2(p[..., 1], p[..., 0]), np.arctan2(p[..., 2], rxy)],
@@ -141,8 +100,11 @@ class World:
     """Ground truth and the sensing of every robot, generated step by step from a seed.
 
     All random draws come from one generator in a fixed order, so a world is a pure
-    function of its config.
+    function of its config. It implements :class:`coordinator.world.scenario.Scenario`.
     """
+
+    window: int | None = None
+    window_prior = "joint"
 
     def __init__(self, cfg: WorldConfig) -> None:
         self.cfg = cfg
@@ -150,15 +112,15 @@ class World:
         nz = cfg.noise
         rng = np.random.default_rng(cfg.seed)
         self._rng = rng
-        T0 = se3.random(rng, (n,))
+        T0 = SE3.random(rng, (n,))
         T0[:, :3, 3] = rng.uniform(0.0, cfg.box_m, size=(n, 3))
         self.T_WB: list[np.ndarray] = [T0]  # per step, (N, 4, 4)
         if cfg.same_extrinsics:
-            T_BS = np.repeat(se3.random(rng, (1,)), n, axis=0)
+            T_BS = np.repeat(SE3.random(rng, (1,)), n, axis=0)
             T_BS[:, :3, 3] = rng.uniform(-cfg.extrinsic_t_m, cfg.extrinsic_t_m, size=(1, 3))
             t_BM = np.repeat(rng.uniform(-cfg.extrinsic_t_m, cfg.extrinsic_t_m, (1, 3)), n, 0)
         else:
-            T_BS = se3.random(rng, (n,))
+            T_BS = SE3.random(rng, (n,))
             T_BS[:, :3, 3] = rng.uniform(-cfg.extrinsic_t_m, cfg.extrinsic_t_m, size=(n, 3))
             t_BM = rng.uniform(-cfg.extrinsic_t_m, cfg.extrinsic_t_m, size=(n, 3))
         self.T_BS = T_BS
@@ -166,18 +128,23 @@ class World:
         s_start = np.array([nz.start_t] * 3 + [nz.start_r] * 3)
         s_sensor = np.array([nz.sensor_t] * 3 + [nz.sensor_r] * 3)
         s_marker = np.full(3, nz.marker_t)
-        start = se3.plus(T0, rng.normal(size=(n, 6)) * s_start)
-        sensor = se3.plus(T_BS, rng.normal(size=(n, 6)) * s_sensor)
+        start = SE3.plus(T0, rng.normal(size=(n, 6)) * s_start)
+        sensor = SE3.plus(T_BS, rng.normal(size=(n, 6)) * s_sensor)
         marker = t_BM + rng.normal(size=(n, 3)) * s_marker
-        self.starts = [
-            RobotStart(i, start[i], s_start, sensor[i], s_sensor, marker[i], s_marker)
+        self.priors = [
+            P.Prior(
+                start_pose=start[i],
+                start_sigma=s_start,
+                sensor_calib=sensor[i],
+                sensor_sigma=s_sensor,
+                marker_calib=marker[i],
+                marker_sigma=s_marker,
+            )
             for i in range(n)
         ]
+        self.model = model(cfg.sensor)
         self.step_index = 0
 
-    # The scenario interface (what the coordinator drives; the MR.CLAM replay offers it
-    # too): n, steps, seed, starts, advance(), positions(), truth(), initial(),
-    # robot_settings().
     @property
     def n(self) -> int:
         return self.cfg.robots
@@ -190,63 +157,52 @@ class World:
     def seed(self) -> int:
         return self.cfg.seed
 
-    @property
-    def planar(self) -> bool:
-        return False
-
     def positions(self) -> np.ndarray:
         """True base positions (N, 3) at the current step (the channel's range gating)."""
         return self.T_WB[-1][:, :3, 3]
 
-    def robot_settings(self) -> dict:
-        """Extra settings every robot is told when it joins (none for the 3-D world)."""
-        return {}
-
-    def initial(self, sensing: list[list[Sensing]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def initial(self, sensing: list[list[P.Sense]]) -> Estimates:
         """Dead reckoning of the noisy odometry from the noisy start, factory calibration."""
-        T = np.stack([s.start_pose for s in self.starts])
-        out = [T]
-        for step in sensing:
-            T = T @ np.stack([s.odometry.T for s in step])
-            out.append(T)
-        return (
-            np.stack(out, 1),
-            np.stack([s.sensor_calib for s in self.starts]),
-            np.stack([s.marker_calib for s in self.starts]),
-        )
+        return dead_reckoning(self.priors, sensing)
 
-    def truth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def truth(self) -> Estimates:
         """Ground truth so far: T_WB (N, t+1, 4, 4), T_BS (N, 4, 4), t_BM (N, 3)."""
-        return np.stack(self.T_WB, axis=1), self.T_BS, self.t_BM
+        return Estimates(np.stack(self.T_WB, axis=1), self.T_BS, self.t_BM)
 
-    def advance(self) -> list[Sensing]:
+    def advance(self) -> list[P.Sense]:
         """Move every robot once, then sense; returns each robot's sensing for the new step."""
         nz, rng, n = self.cfg.noise, self._rng, self.cfg.robots
         self.step_index += 1
         t = self.step_index
         d_t = rng.uniform(0.0, 1.0, size=(n, 3))
         d_r = rng.uniform(-np.pi, np.pi, size=(n, 3))
-        inc = se3.from_rt(euler_zyx(d_r), d_t)
+        inc = SE3.from_rt(euler_zyx(d_r), d_t)
         T_prev = self.T_WB[-1]
         T_new = T_prev @ inc
         self.T_WB.append(T_new)
         dist = np.linalg.norm(d_t, axis=-1)
-        ang = so3.angle(inc[:, :3, :3])
+        ang = SO3.angle(inc[:, :3, :3])
         s_t = np.maximum(nz.odom_t_per_m * dist, nz.odom_floor)
         s_r = np.maximum(nz.odom_r_per_rad * ang / np.sqrt(3.0), nz.odom_floor)
         sig = np.concatenate([np.repeat(s_t[:, None], 3, 1), np.repeat(s_r[:, None], 3, 1)], 1)
-        z_odo = se3.plus(inc, rng.normal(size=(n, 6)) * sig)
+        z_odo = SE3.plus(inc, rng.normal(size=(n, 6)) * sig)
         obs = self._observe(T_new, rng)
         observed_by: list[list[int]] = [[] for _ in range(n)]
         for a in range(n):
             for o in obs[a]:
                 observed_by[o.target].append(a)
         return [
-            Sensing(i, t, Odometry(z_odo[i], sig[i]), obs[i], sorted(observed_by[i]))
+            P.Sense(
+                robot=i,
+                step=t,
+                odometry=P.Odometry(T=z_odo[i], sigma=sig[i]),
+                observations=obs[i],
+                observed_by=sorted(observed_by[i]),
+            )
             for i in range(n)
         ]
 
-    def _observe(self, T_WB: np.ndarray, rng: np.random.Generator) -> list[list[Observation]]:
+    def _observe(self, T_WB: np.ndarray, rng: np.random.Generator) -> list[list[P.Observation]]:
         cfg, nz, n = self.cfg, self.cfg.noise, self.cfg.robots
         T_WS = T_WB @ self.T_BS
         m_W = np.einsum("nij,nj->ni", T_WB[:, :3, :3], self.t_BM) + T_WB[:, :3, 3]
@@ -257,21 +213,20 @@ class World:
         fov = cfg.fov_deg * DEG
         vis = (np.abs(zt[..., 1]) < fov) & (np.abs(zt[..., 2]) < fov)
         np.fill_diagonal(vis, False)
-        sigma = np.array([nz.range_m, nz.bearing, nz.bearing])
-        r_max = cfg.box_m * np.sqrt(3.0)
-        out: list[list[Observation]] = []
+        m = self.model
+        sigma = m.sigma(3, nz.range_m, nz.bearing)
+        bounds = m.bounds(3, cfg.box_m * np.sqrt(3.0), fov)
+        out: list[list[P.Observation]] = []
         for a in range(n):
             cand = np.flatnonzero(vis[a])
             cand = cand[np.argsort(zt[a, cand, 0], kind="stable")][: cfg.max_observed]
             row = []
             for b in cand:
-                z = zt[a, b] + rng.normal(size=3) * sigma
-                is_out = bool(cfg.outliers > 0.0 and rng.uniform() < cfg.outliers)
-                if is_out:
-                    z = np.array(
-                        [rng.uniform(0.0, r_max), rng.uniform(-fov, fov), rng.uniform(-fov, fov)]
-                    )
-                z[1] = np.arctan2(np.sin(z[1]), np.cos(z[1]))
-                row.append(Observation(int(b), z, sigma.copy(), is_out))
+                z = m.predict(p[a, b])[0] + rng.normal(size=len(sigma)) * sigma
+                if cfg.outliers > 0.0 and rng.uniform() < cfg.outliers:
+                    z = np.array([rng.uniform(lo, hi) for lo, hi in bounds])
+                row.append(
+                    P.Observation(target=int(b), z=m.normalise(z), sigma=sigma, model=m.name)
+                )
             out.append(row)
         return out

@@ -8,7 +8,10 @@ previous iteration the channel delivered, and waits until every live robot has r
 A robot whose token disappears is dropped from the run at once; the run goes on and the
 results say who left and when.
 
-Faults (:mod:`coordinator.faults`) are applied at step boundaries by a FaultInjector, from
+The run follows the one :class:`~coordinator.runs.schedule.Schedule` of the in-process runner:
+the same events, here published to the agents and waited for.
+
+Faults (:mod:`coordinator.runtime.faults`) are applied at step boundaries by a FaultInjector, from
 a schedule or by hand (a query on ``ctl/fault``, see ``swarm fault``). A robot that is
 paused or killed is left out of the lockstep at once; a robot that comes back (a restart:
 it rejoins under its old id; or a thawed or reconnected one) is sent the sensing of every
@@ -18,7 +21,6 @@ from the next iteration, expecting no batches of the iteration it missed.
 
 from __future__ import annotations
 
-import json
 import queue
 import threading
 import time
@@ -34,13 +36,14 @@ import zenoh
 import protocol as P
 from agent.jsonlog import JsonLog
 from agent.transport import link_loss
-from coordinator.channel import Channel, delivered
-from coordinator.faults import FaultError, FaultInjector
-from coordinator.metrics import metrics, pose_rmse
-from coordinator.sim import RunConfig
-from coordinator.world import Sensing, World
-
-Scenario = Any  # an object with World's scenario interface (see coordinator.world.World)
+from coordinator.runs import schedule as S
+from coordinator.runs.config import RunConfig
+from coordinator.runs.metrics import metrics, pose_rmse
+from coordinator.runs.result import RunResult
+from coordinator.runtime.faults import FaultError, FaultInjector
+from coordinator.world.channel import Channel, delivered
+from coordinator.world.scenario import Estimates, Scenario, dead_reckoning
+from coordinator.world.simulated import World
 
 
 class RunAborted(RuntimeError):
@@ -63,20 +66,6 @@ class RobotSlot:
     ever_alive: bool = False
 
 
-def sense_message(s: Sensing) -> P.Sense:
-    return P.Sense(
-        robot=s.robot,
-        step=s.step,
-        odometry=P.Odometry(T=s.odometry.T, sigma=s.odometry.sigma) if s.odometry else None,
-        observations=[P.Observation(target=o.target, z=o.z, sigma=o.sigma) for o in s.observations],
-        observed_by=list(s.observed_by),
-        landmarks=[
-            P.LandmarkObservation(landmark=o.landmark, xy=o.xy, z=o.z, sigma=o.sigma)
-            for o in s.landmarks
-        ],
-    )
-
-
 class Coordinator:
     def __init__(
         self,
@@ -90,9 +79,8 @@ class Coordinator:
         scenario: Scenario | None = None,
         faults: FaultInjector | None = None,
     ) -> None:
-        """``scenario``: what to play (default: the simulated world of ``cfg.world``); any
-        object with the :class:`coordinator.world.World` scenario interface, e.g. the
-        MR.CLAM replay of :mod:`coordinator.mrclam_run`."""
+        """``scenario``: what to play (default: the simulated world of ``cfg.world``), e.g.
+        the MR.CLAM replay (:class:`coordinator.world.mrclam.MrclamScenario`)."""
         self.cfg = cfg
         self.session = session
         self.run = run
@@ -115,8 +103,12 @@ class Coordinator:
         self.instance = uuid.uuid4().hex[:12]  # this run's identity (journals check it)
         self.faults = faults if faults is not None else FaultInjector([], self.n)
         self.suspended: set[int] = set()  # paused or killed by a fault: not waited for
-        self.sensing_log: list[list[Sensing]] = []
+        self.sensing_log: list[list[P.Sense]] = []
         self.rejoins: list[dict[str, Any]] = []
+        self.channel = Channel(cfg.channel)
+        # who observed whom at which step, and the neighbours of the last two steps
+        self._last_seen: dict[int, dict[int, int]] = {i: {} for i in range(self.n)}
+        self._nbrs: dict[int, dict[int, set[int]]] = {}
 
     # ------------------------------------------------------------------ callbacks
     def _query_message(self, query: zenoh.Query, cls: type, what: str) -> Any | None:
@@ -144,18 +136,12 @@ class Coordinator:
         if rid is None:
             self.log.event("join_refused", hostname=req.hostname, pid=req.pid, reason="swarm full")
             return
-        s = self.world.starts[rid]
         rep = P.JoinReply(
             run=self.run,
             robot_id=rid,
             n_robots=self.n,
             seed=self.world.seed,
-            start_pose=s.start_pose,
-            start_sigma=s.start_sigma,
-            sensor_calib=s.sensor_calib,
-            sensor_sigma=s.sensor_sigma,
-            marker_calib=s.marker_calib,
-            marker_sigma=s.marker_sigma,
+            prior=self.world.priors[rid],
             settings={
                 "gbp": self.cfg.gbp.model_dump(),
                 "control": {
@@ -163,7 +149,7 @@ class Coordinator:
                     "rate_hz": self.cfg.rate_hz,
                     "instance": self.instance,
                 },
-                **self.world.robot_settings(),
+                "robot": {"window": self.world.window, "window_prior": self.world.window_prior},
             },
         )
         with self._lock:
@@ -285,7 +271,7 @@ class Coordinator:
         slot = self.slots[rid]
         first, last = slot.known_step + 1, len(self.sensing_log)
         for t in range(first, last + 1):
-            self._put(P.sense_key(self.run, rid), sense_message(self.sensing_log[t - 1][rid]))
+            self._put(P.sense_key(self.run, rid), self.sensing_log[t - 1][rid])
         slot.known_step = max(slot.known_step, last)
         self.log.event("catch_up", robot=rid, step=self.step, first=first, last=last)
 
@@ -370,18 +356,50 @@ class Coordinator:
             self.session.declare_queryable(P.fault_key(run), self._on_fault),
         ]
 
-    def execute(self) -> dict[str, Any]:
-        """Run in the configured mode; returns the results schema."""
+    def execute(self) -> RunResult:
+        """Run in the configured mode; returns the results."""
         self._open()
-        return self.run_async() if self.cfg.mode == "async" else self.run_lockstep()
+        t_start = time.perf_counter()
+        self.log.event("start", config=self.cfg.to_dict(), run=self.run)
+        self.wait_for_joins()
+        self.log.event("all_joined", robots=self.live())
+        t_joined = time.perf_counter()
+        lockstep = self.cfg.mode != "async"
+        history = self.run_lockstep() if lockstep else self.run_async()
+        self.faults.finish(self.steps, self)
+        if lockstep:
+            self._put(P.ctl_key(self.run, "stop"), P.Stop(reason="run complete"))
+        return self._results(t_start, t_joined, history, self.cfg.mode)
 
-    def _publish_step(self, t: int, channel: Channel) -> list[Sensing]:
-        cfg, run = self.cfg, self.run
+    # ------------------------------------------------------------------ events
+    def _sense(self, t: int) -> None:
+        """``Sense(t)``: faults of the step boundary, the world moves, each live robot gets
+        its sensing; the robots' neighbours (while they share a remote edge: for ever, or,
+        when the scenario's robots slide a window of W timesteps, while one observed the other
+        in the last W steps)."""
         self.step = t
         self.faults.begin_step(t, self)
-        parts, robot_loss, impair = self.faults.channel(t)
         sensing = self.world.advance()
         self.sensing_log.append(sensing)
+        live = set(self.live())
+        for s in sensing:
+            if s.robot in live:
+                self._put(P.sense_key(self.run, s.robot), s)
+                self.slots[s.robot].known_step = t
+            for o in s.observations:
+                self._last_seen[s.robot][o.target] = t
+                self._last_seen[o.target][s.robot] = t
+        w = self.world.window
+        self._nbrs[t] = {
+            i: {j for j, tl in v.items() if w is None or tl > t - w}
+            for i, v in self._last_seen.items()
+        }
+        self._nbrs.pop(t - 2, None)
+
+    def _links(self, t: int) -> None:
+        """``Links(t)``: the channel of step t (faults included), published."""
+        cfg, channel = self.cfg, self.channel
+        parts, robot_loss, impair = self.faults.channel(t)
         channel.update(self.world.positions(), partitions=parts, robot_loss=np.array(robot_loss))
         unlimited = cfg.channel.comm_range is None and not cfg.channel.partitions and parts is None
         up = (
@@ -394,7 +412,7 @@ class Coordinator:
         )
         groups = [list(g) for g in (parts if parts is not None else cfg.channel.partitions)]
         self._put(
-            P.ctl_key(run, "links"),
+            P.ctl_key(self.run, "links"),
             P.LinkState(
                 step=t,
                 loss=cfg.channel.loss,
@@ -407,12 +425,6 @@ class Coordinator:
                 ],
             ),
         )
-        live = set(self.live())
-        for s in sensing:
-            if s.robot in live:
-                self._put(P.sense_key(run, s.robot), sense_message(s))
-                self.slots[s.robot].known_step = t
-        return sensing
 
     def _record(self, rep: P.StateReport) -> None:
         slot = self.slots[rep.robot]
@@ -436,22 +448,59 @@ class Coordinator:
             if rep is not None:
                 self._record(rep)
 
-    def run_async(self) -> dict[str, Any]:
+    def _step_done(self, t: int, history: list[dict[str, Any]]) -> None:
+        history.append({"step": t, "metrics": self._metrics(t)})
+        self.log.event("step_done", step=t, metrics=history[-1]["metrics"], live=self.live())
+
+    def run_lockstep(self) -> list[dict[str, Any]]:
+        """The schedule's events over Zenoh: ``Iterate`` names, per robot, the senders whose
+        batches of the previous ``Deliver`` the channel passed; the reports of every live
+        robot close an iteration. Returns the history."""
+        iters = self.cfg.gbp.iters_per_step
+        sched = S.Schedule(self.steps, iters, window=self.world.window)
+        history: list[dict[str, Any]] = []
+        reported: set[int] = set()
+        expect: dict[int, list[int]] | None = None
+        for ev in sched.events():
+            if isinstance(ev, S.Sense):
+                self._sense(ev.step)
+            elif isinstance(ev, S.Links):
+                self._links(ev.step)
+            elif isinstance(ev, S.Deliver):
+                # the agents take these batches in themselves; the next Iterate names them
+                expect = self._expect(
+                    set(self.live()),
+                    reported,
+                    self._nbrs[ev.step],
+                    self.channel.up,
+                    self.channel.robot_loss,
+                    ev.step,
+                    ev.iteration,
+                )
+            elif isinstance(ev, S.Iterate):
+                t, k = ev.step, ev.iteration
+                if expect is None:
+                    expect = {r: [] for r in self.live()}
+                self._put(P.ctl_key(self.run, "iterate"), P.Iterate.of(t, k, expect))
+                reported = self._collect(t, k, set(expect))
+                expect = None
+                if self.progress:
+                    self.progress("iterations", (t - 1) * iters + k + 1, self.steps * iters)
+            elif isinstance(ev, S.StepDone):
+                self._step_done(ev.step, history)
+        return history
+
+    def run_async(self) -> list[dict[str, Any]]:
         """Free-running: the world steps every ``iters / rate`` seconds; robots iterate at
-        their own pace on whatever has arrived."""
-        t_start = time.perf_counter()
-        cfg = self.cfg
-        self.log.event("start", config=cfg.to_dict(), run=self.run)
-        self.wait_for_joins()
-        t_joined = time.perf_counter()
-        channel = Channel(cfg.channel)
-        period = cfg.gbp.iters_per_step / cfg.rate_hz
-        history = []
+        their own pace on whatever has arrived. Returns the history."""
+        period = self.cfg.gbp.iters_per_step / self.cfg.rate_hz
+        history: list[dict[str, Any]] = []
         for t in range(1, self.steps + 1):
-            self._publish_step(t, channel)
+            self._sense(t)
+            self._links(t)
             self._drain_for(period)
             if t > 1:
-                history.append({"step": t - 1, "metrics": self._metrics(t - 1)})
+                self._step_done(t - 1, history)
             if self.progress:
                 self.progress("steps", t, self.steps)
         self._put(P.ctl_key(self.run, "stop"), P.Stop(reason="run complete"))
@@ -461,100 +510,40 @@ class Coordinator:
             if set(self.live()) <= set(self._complete(T)):
                 break
             self._drain_for(0.1)
-        history.append({"step": T, "metrics": self._metrics(T)})
-        self.faults.finish(T, self)
-        return self._results(t_start, t_joined, self.sensing_log, history, "async")
+        self._step_done(T, history)
+        return history
 
-    def run_lockstep(self) -> dict[str, Any]:
-        t_start = time.perf_counter()
-        run, cfg = self.run, self.cfg
-        self.log.event("start", config=cfg.to_dict(), run=run)
-        self.wait_for_joins()
-        self.log.event("all_joined", robots=self.live())
-        t_joined = time.perf_counter()
-        channel = Channel(cfg.channel)
-        iters = cfg.gbp.iters_per_step
-        nbrs: dict[int, set[int]] = {i: set() for i in range(self.n)}
-        # robots are neighbours while they share a remote edge: for ever, or, when the
-        # scenario's robots slide a window of W timesteps, while one of them observed the
-        # other at a timestep in the window (the last W steps)
-        window = getattr(self.world, "window", None)
-        last_seen: dict[int, dict[int, int]] = {i: {} for i in range(self.n)}
-        # the previous step's links, neighbours and step, and who reported its last iteration
-        prev: tuple[np.ndarray, np.ndarray, dict[int, set[int]], int] | None = None
-        reported: set[int] = set()
-        history = []
-        for t in range(1, self.steps + 1):
-            sensing = self._publish_step(t, channel)
-            for s in sensing:
-                for o in s.observations:
-                    last_seen[s.robot][o.target] = t
-                    last_seen[o.target][s.robot] = t
-            new_nbrs = {
-                i: {j for j, tl in v.items() if window is None or tl > t - window}
-                for i, v in last_seen.items()
-            }
-            for k in range(iters):
-                live = set(self.live())
-                if k == 0:
-                    if prev is None:
-                        expect = {r: [] for r in live}
-                    else:
-                        p_up, p_loss, p_nbrs, p_t = prev
-                        expect = self._expect(
-                            live, reported, p_nbrs, p_up, p_loss, p_t, iters - 1, cfg
-                        )
-                else:
-                    expect = self._expect(
-                        live, reported, new_nbrs, channel.up, channel.robot_loss, t, k - 1, cfg
-                    )
-                self._put(
-                    P.ctl_key(run, "iterate"),
-                    P.Iterate.of(t, k, expect),
-                )
-                reported = self._collect(t, k, set(expect))
-                if self.progress:
-                    self.progress("iterations", (t - 1) * iters + k + 1, self.steps * iters)
-            nbrs = new_nbrs
-            prev = (
-                channel.up.copy(),
-                channel.robot_loss.copy(),
-                {i: set(v) for i, v in nbrs.items()},
-                t,
-            )
-            history.append({"step": t, "metrics": self._metrics(t)})
-            self.log.event("step_done", step=t, metrics=history[-1]["metrics"], live=self.live())
-        self.faults.finish(self.steps, self)
-        self._put(P.ctl_key(run, "stop"), P.Stop(reason="run complete"))
-        return self._results(t_start, t_joined, self.sensing_log, history, "lockstep")
-
-    def _results(self, t_start, t_joined, sensing_log, history, mode) -> dict[str, Any]:
-        cfg = self.cfg
+    def _results(self, t_start, t_joined, history, mode) -> RunResult:  # noqa: ANN001
         gt = self.world.truth()
-        init = self.world.initial(sensing_log)
+        init = dead_reckoning(self.world.priors, self.sensing_log)
         alive_end = self._complete(self.steps)
-        res = {
-            "config": cfg.to_dict() | {"backend": "zenoh"},
-            "initial": metrics(*(x[alive_end] for x in init), *(x[alive_end] for x in gt)),
-            "final": self._metrics(self.steps),
-            "history": history,
-            "wall_s": time.perf_counter() - t_start,
-            "traffic": self._traffic(cfg.gbp.iters_per_step),
-            "left": self.left,
-            "join_s": t_joined - t_start,
-            "bad_inputs": self.bad_inputs,
-            "faults": self.faults.records(),
-            "rejoined": self.rejoins,
-            "per_robot_final": self._per_robot(self.steps),
-        }
+        complete = alive_end == list(range(self.n))
+        res = RunResult(
+            config=self.cfg.to_dict() | {"backend": "zenoh"},
+            initial=metrics(*(x[alive_end] for x in init), *(x[alive_end] for x in gt)),
+            final=self._metrics(self.steps),
+            history=history,
+            wall_s=time.perf_counter() - t_start,
+            traffic=self._traffic(self.cfg.gbp.iters_per_step),
+            extra={
+                "left": self.left,
+                "join_s": t_joined - t_start,
+                "bad_inputs": self.bad_inputs,
+                "faults": self.faults.records(),
+                "rejoined": self.rejoins,
+                "per_robot_final": self._per_robot(self.steps),
+            },
+            estimates=Estimates(*self._estimate_arrays(alive_end)) if complete else None,
+        )
         self._save_estimates()
-        self.log.event("done", wall_s=res["wall_s"], final=res["final"], mode=mode)
+        self.log.event("done", wall_s=res.wall_s, final=res.final, mode=mode)
         return res
 
-    def _expect(self, live, reported, nbrs, up, robot_loss, t, k, cfg) -> dict[int, list[int]]:
+    def _expect(self, live, reported, nbrs, up, robot_loss, t, k) -> dict[int, list[int]]:  # noqa: ANN001
         """For each robot taking part in the next iteration, the senders whose batches of
         iteration (t, k) the channel delivered. Only robots that reported (t, k) sent any;
         a robot that did not take part in (t, k) (it was away) expects none."""
+        cfg = self.cfg
         out: dict[int, list[int]] = {}
         for r in sorted(live):
             if r not in reported:
@@ -636,7 +625,3 @@ class Coordinator:
             except Exception:  # noqa: BLE001
                 pass
         self.log.close()
-
-
-def write_json(path: Path, obj: Any) -> None:
-    path.write_text(json.dumps(obj, indent=1))

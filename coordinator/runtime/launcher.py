@@ -27,9 +27,13 @@ from typing import Any
 
 import zenoh
 
-from agent.node import zenoh_config
-from coordinator.process import Coordinator
-from coordinator.sim import RunConfig
+from agent.session import zenoh_config
+from coordinator.runs.config import RunConfig
+from coordinator.runs.result import RunResult
+from coordinator.runtime.coordinator import Coordinator
+from coordinator.world.channel import ChannelConfig
+from coordinator.world.mrclam import MrclamConfig, MrclamScenario, load
+from coordinator.world.simulated import WorldConfig
 
 
 def free_port() -> int:
@@ -77,7 +81,7 @@ def spawn_method(spawn: str | None) -> str:
 def agent_env() -> dict[str, str]:
     """An agent's environment: this one without ``SWARM_*`` settings (the command line
     says everything), BLAS limited to one thread."""
-    from agent.forkserver import ONE_BLAS_THREAD
+    from agent.envsettings import ONE_BLAS_THREAD
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}
     return env | ONE_BLAS_THREAD
@@ -160,7 +164,7 @@ def run_emulator(
     faults: list[Any] | None = None,
     journal: bool | None = None,
     spawn: str | None = None,
-) -> dict[str, Any]:
+) -> RunResult:
     """Run coordinator + N agent processes; returns the results (schema of ``swarm sim``).
 
     ``scenario``: what the coordinator plays (default: the simulated world of
@@ -171,7 +175,7 @@ def run_emulator(
     journal in ``out_dir/journal`` (default: when the schedule kills or restarts robots;
     without one a restarted agent rebuilds from the resent sensing alone). ``spawn``: how
     agents start (:func:`spawn_agent`; default :func:`spawn_method`'s)."""
-    from coordinator.faults import FaultInjector, ProcessBackend
+    from coordinator.runtime.faults import FaultInjector, ProcessBackend
 
     spawn = spawn_method(spawn)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -201,18 +205,48 @@ def run_emulator(
         if on_started is not None:
             on_started(procs)
         res = coord.execute()
-        res["agent_exit_codes"] = []
+        codes: list[int | None] = []
         stop_deadline = time.monotonic() + 10.0
         for p in procs:
             try:
-                res["agent_exit_codes"].append(
-                    p.wait(timeout=max(0.01, stop_deadline - time.monotonic()))
-                )
+                codes.append(p.wait(timeout=max(0.01, stop_deadline - time.monotonic())))
             except subprocess.TimeoutExpired:
-                res["agent_exit_codes"].append(None)
-        res["agent_max_rss_mb"] = agent_peak_memory(out_dir / "logs")
+                codes.append(None)
+        res.extra["agent_exit_codes"] = codes
+        res.extra["agent_max_rss_mb"] = agent_peak_memory(out_dir / "logs")
         return res
     finally:
         stop_all(procs)
         coord.close()
         session.close()
+
+
+def run_mrclam(
+    cfg: MrclamConfig,
+    out_dir: Path,
+    ds: Any = None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> RunResult:
+    """MR.CLAM with one ``swarm-agent`` process per robot and this process as coordinator
+    (lockstep); the results of :func:`coordinator.runs.mrclam.run_inproc`."""
+    from coordinator.runs.mrclam import result
+
+    t0 = time.perf_counter()
+    ds = load(cfg) if ds is None else ds
+    sc = MrclamScenario(ds, cfg)
+    run_cfg = RunConfig(
+        world=WorldConfig(robots=sc.n, steps=sc.steps, seed=cfg.seed),
+        gbp=cfg.settings,
+        channel=ChannelConfig(seed=cfg.seed),
+    )
+    res = run_emulator(run_cfg, out_dir, progress=progress, scenario=sc)
+    if res.estimates is None:
+        missing = [r for r in range(sc.n) if str(r) not in res.extra["per_robot_final"]]
+        raise RuntimeError(f"robots {missing} reported no estimates (see {out_dir / 'logs'})")
+    replay = MrclamScenario(ds, cfg)  # the coordinator's dead reckoning: replay the odometry
+    init = replay.initial([replay.advance() for _ in range(sc.steps)])
+    wall = time.perf_counter() - t0
+    out = result(cfg, sc, res.estimates, init, res.history, wall, res.traffic, "zenoh")
+    for k in ("left", "join_s", "bad_inputs", "agent_exit_codes", "agent_max_rss_mb"):
+        out.extra[k] = res.extra[k]
+    return out

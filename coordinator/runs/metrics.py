@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.lie import so3
+from agent.lie import SO3
 
 
 def pose_rmse(est: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -17,7 +17,7 @@ def pose_rmse(est: np.ndarray, gt: np.ndarray) -> dict[str, float]:
     te = est[..., :d, d] - gt[..., :d, d]
     R = np.swapaxes(gt[..., :d, :d], -1, -2) @ est[..., :d, :d]
     if d == 3:
-        ang = so3.angle(R)
+        ang = SO3.angle(R)
     else:
         ang = np.abs(np.arctan2(R[..., 1, 0], R[..., 0, 0]))
     return {

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from coordinator.faults import CONTAINER_ACTIONS, FaultError
+from coordinator.runtime.faults import CONTAINER_ACTIONS, FaultError
 
 CHAIN = "GBP_FAULT"
 
@@ -158,7 +158,7 @@ def make_backend(kind: str, kinds: set[str]) -> Any:
     scheduled or the socket is there, else none)."""
     import os
 
-    from coordinator.faults import NoBackend
+    from coordinator.runtime.faults import NoBackend
 
     if kind == "none":
         return NoBackend()

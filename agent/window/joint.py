@@ -1,34 +1,14 @@
-"""Marginalising a robot's oldest timestep into one dense prior on its blanket.
+"""A sliding window's joint prior (``window_prior="joint"``, the default).
 
-The alternative to :meth:`agent.gbp.graph.FactorGraph.marginalise`'s per-variable constant
-messages (``window_prior="messages"``), selected by ``window_prior="joint"``.
-
-Let ``l`` be the robot's leaving variables (``T_WB[k]``, ``T_WS[k]``, ``t_WM[k]``) and
-``b`` its blanket: the robot's other variables that the robot's own factors on ``l``
-touch (``T_WB[k+1]``, ``T_BS``, ``t_BM``). Every factor on ``l`` enters the local
-Gauss-Newton system at the current estimates, in the tangents there:
-
-- a factor of this robot whose variables are all this robot's is linearised,
-  ``H += w J^T L J``, ``g += w J^T L r`` (``w`` the DCS weight ``s^2`` at its current
-  energy when the engine would apply one); the previous marginal prior is one of them;
-- any other factor (a range-bearing factor with a peer's marker in it, a peer's factor on
-  this robot's marker, or a constant message) enters through the message it last
-  delivered to each of this robot's variables, transported to the current estimate:
-  ``H += Lambda_m``, ``g -= eta_m``. That is what GBP already knows about the peers' side,
-  and it is the same whether the peer's factor is in this graph (in process) or not
-  (an agent process), so both backends build the same prior.
-
-The prior is the Schur complement onto ``b`` (Bishop, PRML eq. 2.69):
+:func:`local_marginal` eliminates a robot's leaving timestep (``T_WB[k]``, ``T_WS[k]``,
+``t_WM[k]``) from the robot's own factors linearised at the current estimates, the peers'
+side entering through the messages they last delivered, and returns the Schur complement
+onto the robot's blanket (``T_WB[k+1]``, ``T_BS``, ``t_BM``; Bishop, PRML eq. 2.69):
 
     ``Lambda = H_bb - H_bl H_ll^-1 H_lb``,  ``eta = -(g_b - H_bl H_ll^-1 g_l)``
 
-in the tangents at the blanket's current estimates, stored as the
-:class:`agent.factors.marginal_prior.MarginalPrior` with mean ``mu = Lambda^-1 eta``. Only
-the cross-robot correlations are dropped (each peer's message is used as an independent
-unary, as loopy GBP does on every edge); within the robot the elimination is exact for the
-linearised factors, so its prior carries no information twice: the past constrains a
-robot's heading and its sensor's rotation jointly, and this prior says so, where the
-constant messages would say it about each as if it were certain of the other.
+which :func:`add_marginal_prior` adds as one :class:`~agent.factors.marginal_prior.MarginalPrior`.
+Why it keeps what the per-variable messages lose: ``docs/design/window.md``.
 """
 
 from __future__ import annotations
@@ -40,14 +20,14 @@ import numpy as np
 from agent.factors.marginal_prior import marginal_prior
 from agent.gbp import keys
 from agent.gbp.gaussian import transport
-from agent.gbp.spaces import Space
+from agent.lie import LieGroup
 
 
 @dataclass
 class LocalMarginal:
     """A Gaussian on ``keys`` (slot order) in the tangents at ``points``."""
 
-    spaces: tuple[Space, ...]
+    spaces: tuple[LieGroup, ...]
     keys: list[int]
     points: list[np.ndarray]
     eta: np.ndarray
@@ -90,17 +70,17 @@ def local_marginal(graph, owner: int, leaving: list[int]) -> LocalMarginal | Non
     """Robot ``owner``'s prior on its blanket after eliminating ``leaving`` (see the
     module docstring); None if nothing of the robot's stays connected to them."""
     leave = np.array(sorted({int(k) for k in leaving}), dtype=np.int64)
-    layout: dict[int, tuple[Space, np.ndarray]] = {}  # key -> (space, current point)
+    layout: dict[int, tuple[LieGroup, np.ndarray]] = {}  # key -> (space, current point)
     # (order, a, b, M) with b = None for a gradient term: summed in key order at the end, so
     # that the sums do not depend on where the factors sit in the graph (one robot's graph
     # or the shared in-process one hold them in different orders)
     terms: list[tuple[tuple[int, int, int], int, int | None, np.ndarray]] = []
 
-    def var(space: Space, key: int) -> None:
+    def var(space: LieGroup, key: int) -> None:
         if key not in layout:
             layout[key] = (space, graph.point(space, key))
 
-    def unary(space: Space, key: int, es_t, j: int) -> None:  # noqa: ANN001
+    def unary(space: LieGroup, key: int, es_t, j: int) -> None:  # noqa: ANN001
         """The message on edge ``j`` into variable ``key``, at its current point."""
         if not es_t["f2v_in_ok"][j]:
             return
@@ -134,7 +114,7 @@ def local_marginal(graph, owner: int, leaving: list[int]) -> LocalMarginal | Non
             for k, (v, st) in enumerate(zip(vk, stores, strict=True))
         ]
         local = (keys.factor_owner(t["key"][idx]) == owner) & np.logical_and.reduce(mine)
-        if getattr(ft, "constant", False):
+        if ft.constant:
             local[:] = False
         # factors entering through their messages, on this robot's variables
         for k, sp in enumerate(ft.slots):

@@ -1,12 +1,12 @@
-"""The factor contract: what a factor type gives the GBP engine.
+"""The factor contract: what a factor type gives the GBP engine (GTSAM's factor/noise split).
 
-A factor type is the measurement model only (GTSAM's factor/noise split): it says which
-spaces its slots live on, the size of its residual, the constants each instance carries,
-and how to linearise a batch of instances at given points:
+A factor type is the measurement model only: the groups its slots live on, the size of its
+residual, the constants each instance carries, and how to linearise a batch of instances:
 
     r(X (+) d) ~= r(X) + J d,   J = [J_1 ... J_k]   (right perturbations, slot order)
 
-The noise model (information ``L`` per instance) and the robust kernel are the engine's.
+The noise model (the information ``L`` of each instance, :func:`information`) and the
+robust kernel are the engine's.
 """
 
 from __future__ import annotations
@@ -15,15 +15,16 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from agent.gbp.spaces import Space
+from agent.lie import LieGroup
 
 
 class FactorType(ABC):
     name: str
     kind: int  # factor kind of agent.gbp.keys (orders sums and keys)
-    slots: tuple[Space, ...]
+    slots: tuple[LieGroup, ...]
     res_dim: int
     robust: bool = False  # whether the DCS kernel applies when robust mode is on
+    constant: bool = False  # its message is fixed: the engine never linearises it
     consts: dict[str, tuple[int, ...]] = {}  # name -> per-instance shape
 
     @property
@@ -35,3 +36,8 @@ class FactorType(ABC):
         self, X: list[np.ndarray], c: dict[str, np.ndarray]
     ) -> tuple[np.ndarray, np.ndarray]:
         """Residuals (n, m) and Jacobians (n, m, dim) of n instances at points ``X[slot]``."""
+
+
+def information(sigma: np.ndarray) -> np.ndarray:
+    """Diagonal information matrix from standard deviations."""
+    return np.diag(1.0 / np.asarray(sigma, dtype=np.float64) ** 2)

@@ -1,0 +1,29 @@
+"""Relative motion between two variables of any group (odometry, paper eq. 9), as GTSAM's
+``BetweenFactor<VALUE>``.
+
+``r = (X1^-1 X2) (-) Z = Log(Z^-1 X1^-1 X2)``; with ``D = X1^-1 X2``:
+``J_1 = -Jr^-1(r) Ad(D^-1)``, ``J_2 = Jr^-1(r)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.gbp.factor import FactorType
+from agent.lie import LieGroup
+
+
+class Between(FactorType):
+    def __init__(self, group: LieGroup, kind: int, name: str) -> None:
+        self.slots = (group, group)
+        self.res_dim = group.dim
+        self.kind = kind
+        self.name = f"{name}_{group.name}"
+        self.consts = {"Z": group.point_shape}
+
+    def linearise(self, X, c):
+        g = self.slots[0]
+        D, JD1, _ = g.between(X[0], X[1])
+        r = g.minus(D, c["Z"])
+        Jri = g.jr_inv(r)
+        return r, np.concatenate([Jri @ JD1, Jri], axis=-1)

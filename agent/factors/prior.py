@@ -1,0 +1,21 @@
+"""A prior on one variable of any group: ``r = X (-) Z``, ``J = Jr^-1(r)`` (on R^n:
+``r = x - z``, ``J = I``). The start pose and the factory calibration of sensor and marker."""
+
+from __future__ import annotations
+
+from agent.gbp.factor import FactorType
+from agent.lie import LieGroup
+
+
+class Prior(FactorType):
+    def __init__(self, group: LieGroup, kind: int, name: str) -> None:
+        self.slots = (group,)
+        self.res_dim = group.dim
+        self.kind = kind
+        self.name = f"{name}_{group.name}"
+        self.consts = {"Z": group.point_shape}
+
+    def linearise(self, X, c):
+        g = self.slots[0]
+        r = g.minus(X[0], c["Z"])
+        return r, g.jr_inv(r)

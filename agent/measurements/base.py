@@ -1,0 +1,39 @@
+"""The contract of a measurement model (see :mod:`agent.measurements`)."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+
+class MeasurementModel(ABC):
+    """``z = h(p) + n`` for a point ``p`` (..., d) in the sensor frame, d = 2 or 3."""
+
+    #: Name on the wire and on the command line.
+    name: str
+
+    @abstractmethod
+    def dim(self, d: int) -> int:
+        """Size of a measurement of a point in ``d`` dimensions."""
+
+    @abstractmethod
+    def predict(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``h(p)`` (..., m) and ``dh/dp`` (..., m, d)."""
+
+    def residual(self, h: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """``h - z`` (a model with angles wraps them to (-pi, pi])."""
+        return h - z
+
+    @abstractmethod
+    def sigma(self, d: int, range_m: float, angle_rad: float) -> np.ndarray:
+        """Standard deviations of a measurement, from a range and an angle sigma."""
+
+    @abstractmethod
+    def bounds(self, d: int, r_max: float, fov_rad: float) -> list[tuple[float, float]]:
+        """The measurement space (per component, low and high) inside a field of view
+        ``+-fov_rad`` and up to ``r_max``: where the simulated world draws outliers."""
+
+    def normalise(self, z: np.ndarray) -> np.ndarray:
+        """A sampled measurement in its canonical range (in place); the identity here."""
+        return z

@@ -1,0 +1,137 @@
+"""``swarm mrclam``: real data, UTIAS MR.CLAM in SE(2) with sliding-window GBP (Table II)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from rich.console import Console
+
+from agent.gbp.settings import GBPSettings
+from agent.window import WINDOW_PRIORS
+from coordinator.cli.options import ConfigError, default_out, named_tasks, progress_bar
+from coordinator.runs.result import print_report
+
+
+def add(sub) -> None:  # noqa: ANN001
+    pm = sub.add_parser("mrclam", help="real data: UTIAS MR.CLAM, sliding-window GBP")
+    pm.add_argument("--dataset", type=Path, required=True, help="an MRCLAM_DatasetN folder")
+    pm.add_argument(
+        "--calib-noise", action="store_true", help="add noise (0.05 m, 10 deg) to the given T_BS"
+    )
+    pm.add_argument(
+        "--calib", action=argparse.BooleanOptionalAction, default=True, help="auto-calibration"
+    )
+    pm.add_argument("--window", type=int, default=30, help="timesteps in the sliding window")
+    pm.add_argument(
+        "--window-prior",
+        choices=list(WINDOW_PRIORS),
+        default="joint",
+        help="what a timestep leaving the window leaves: joint (default), one dense prior per "
+        "robot on its next pose and extrinsics; messages, per-variable constant messages",
+    )
+    pm.add_argument("--dt", type=float, default=1.0, help="grid step [s]")
+    pm.add_argument("--duration", type=float, default=None, help="seconds of data (default all)")
+    pm.add_argument("--t-start", type=float, default=None, help="first grid time [s]")
+    pm.add_argument("--iters", type=int, default=30, help="GBP iterations per step")
+    pm.add_argument("--seed", type=int, default=0)
+    pm.add_argument("--dropout", type=float, default=0.3, help="internal and external")
+    pm.add_argument("--robust", action=argparse.BooleanOptionalAction, default=True)
+    pm.add_argument("--backend", choices=["inproc", "zenoh"], default="inproc")
+    pm.add_argument(
+        "--solver",
+        choices=["gbp", "map"],
+        default="gbp",
+        help="gbp (default): sliding-window GBP; map: the centralised batch MAP of the same "
+        "factors over the whole run (coordinator/baselines/batch_map.py)",
+    )
+    pm.add_argument(
+        "--range-sigma-per-m",
+        type=float,
+        default=0.0,
+        help="range sigma grows with range: max(0.08 m, this * range); 0 (default): the "
+        "paper's constant 0.08 m. Dataset 6's readings against its ground truth: 0.045",
+    )
+    pm.add_argument("--out", type=Path, default=None)
+    pm.set_defaults(func=cmd_mrclam)
+
+
+def cmd_mrclam(a: argparse.Namespace) -> int:
+    from coordinator.baselines.batch_map import run_map
+    from coordinator.runs.mrclam import run_inproc, write_outputs
+    from coordinator.runtime.launcher import run_mrclam
+    from coordinator.world.datasets.mrclam import DatasetError
+    from coordinator.world.mrclam import MrclamConfig, load
+
+    console = Console()
+    checks = [
+        ("--window", a.window, a.window >= 2),
+        ("--dt", a.dt, a.dt > 0.0),
+        ("--duration", a.duration, a.duration is None or a.duration > 0.0),
+        ("--iters", a.iters, a.iters >= 1),
+        ("--dropout", a.dropout, 0.0 <= a.dropout <= 1.0),
+        ("--range-sigma-per-m", a.range_sigma_per_m, 0.0 <= a.range_sigma_per_m < math.inf),
+    ]
+    for name, value, ok in checks:
+        if not ok:
+            raise ConfigError(f"{name}: invalid value {value!r}")
+    if a.solver == "map" and a.backend != "inproc":
+        raise ConfigError(
+            f"--solver map: runs in process (centralised); --backend {a.backend} is for GBP"
+        )
+    gbp = GBPSettings(
+        seed=a.seed,
+        robust=a.robust,
+        dropout_internal=a.dropout,
+        dropout_external=a.dropout,
+        iters_per_step=a.iters,
+    )
+    cfg = MrclamConfig(
+        dataset=a.dataset,
+        dt=a.dt,
+        duration=a.duration,
+        t_start=a.t_start,
+        window=a.window,
+        window_prior=a.window_prior,
+        calib=a.calib,
+        calib_noise=a.calib_noise,
+        seed=a.seed,
+        gbp=gbp,
+        backend=a.backend,
+        range_sigma_per_m=a.range_sigma_per_m,
+    )
+    try:
+        ds = load(cfg)
+    except DatasetError as e:
+        print(f"swarm: dataset {cfg.dataset}: {e}", file=sys.stderr)
+        return 2
+    out = a.out or default_out("mrclam")
+    steps = ds.times.shape[0] - 1
+    console.print(
+        f"MR.CLAM {cfg.dataset.name}: {len(ds.robots)} robots, {steps} steps of {cfg.dt} s, "
+        f"window {cfg.window}, calib {'on' if cfg.calib else 'off'}, "
+        f"calib noise {'on' if cfg.calib_noise else 'off'}, "
+        + ("centralised batch MAP" if a.solver == "map" else f"GBP, backend {cfg.backend}")
+    )
+    with progress_bar(console) as prog:
+        progress = named_tasks(prog)
+        if a.solver == "map":
+            res = run_map(cfg, ds, progress=lambda k, n: progress("steps", k, n))
+        elif cfg.backend == "zenoh":
+            res = run_mrclam(cfg, out, ds, progress)
+        else:
+            res = run_inproc(cfg, ds, lambda k, n: progress("GBP iterations", k, n))
+    paths = write_outputs(out, res, ds)
+    print_report(res, console)
+    cal = res.extra["calibration"]
+    if cfg.calib:
+        g, e = cal["given_offset"], cal["estimated_offset"]
+        console.print(
+            f"sensor extrinsic offset from identity (RMSE over robots): given "
+            f"{g['t_rmse_m']:.4f} m / {g['r_rmse_deg']:.3f} deg -> estimated "
+            f"{e['t_rmse_m']:.4f} m / {e['r_rmse_deg']:.3f} deg"
+        )
+    console.print(f"results: {paths['results']}  plot: {paths['plot']}  TUM: {paths['tum']}")
+    return 0

@@ -1,0 +1,146 @@
+"""``swarm run``: the emulator, a coordinator and N ``swarm-agent`` processes over Zenoh; and
+``swarm coordinator``, the coordinator as its own process (compose)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from rich.console import Console
+
+from agent.envsettings import source
+from coordinator.cli.options import (
+    ConfigError,
+    add_run_options,
+    check_rate,
+    config_from_args,
+    default_out,
+    load_faults,
+    named_tasks,
+    print_faults,
+    progress_bar,
+)
+from coordinator.runs.result import print_report
+
+
+def add(sub) -> argparse.ArgumentParser:  # noqa: ANN001
+    """Adds ``run`` and ``coordinator``; returns the coordinator's parser (whose options
+    the environment may set)."""
+    pr = sub.add_parser("run", help="the emulator: coordinator + N swarm-agent processes")
+    add_run_options(pr)
+    pr.add_argument("--mode", choices=["lockstep", "async"], default="lockstep")
+    pr.add_argument("--rate", type=float, default=20.0, help="async: iterations per second")
+    pr.add_argument("--faults", type=Path, default=None, help="a YAML fault schedule")
+    pr.add_argument(
+        "--spawn",
+        choices=["fork", "exec"],
+        default=None,
+        help="how agents start: forked from one warmed parent (default on Linux) or each "
+        "as a new swarm-agent command",
+    )
+    pr.set_defaults(func=cmd_run)
+    pc = sub.add_parser("coordinator", help="the coordinator process (for compose)")
+    add_run_options(pc)
+    pc.add_argument("--run", default="run")
+    pc.add_argument("--connect", action="append", default=None, help="router endpoint")
+    pc.add_argument("--zenoh-mode", choices=["client", "peer"], default="client")
+    pc.add_argument("--run-mode", choices=["lockstep", "async"], default="lockstep")
+    pc.add_argument("--rate", type=float, default=20.0)
+    pc.add_argument("--join-timeout", type=float, default=120.0)
+    pc.add_argument("--report-timeout", type=float, default=60.0)
+    pc.add_argument(
+        "--router-timeout",
+        type=float,
+        default=30.0,
+        help="seconds to wait for the router before failing",
+    )
+    pc.add_argument("--faults", type=Path, default=None, help="a YAML fault schedule")
+    pc.add_argument(
+        "--fault-backend",
+        choices=["auto", "docker", "none"],
+        default="auto",
+        help="who pauses/kills/restarts robots (auto: docker if its socket is there)",
+    )
+    pc.set_defaults(func=cmd_coordinator)
+    return pc
+
+
+def cmd_run(a: argparse.Namespace) -> int:
+    from coordinator.runtime.launcher import run_emulator
+
+    console = Console()
+    cfg = config_from_args(a, "gbp")
+    check_rate(a)
+    cfg = dataclasses.replace(cfg, mode=a.mode, rate_hz=a.rate)
+    faults = load_faults(a, cfg)
+    out = a.out or default_out("run")
+    with progress_bar(console) as prog:
+        progress = named_tasks(prog)
+        res = run_emulator(cfg, out, progress=progress, faults=faults, spawn=a.spawn)
+    path = res.write(out)
+    print_report(res, console)
+    if res.extra.get("left"):
+        console.print(f"robots that left: {res.extra['left']}")
+    print_faults(res.to_json(), console)
+    console.print(f"results: {path}  logs: {out / 'logs'}")
+    return 0
+
+
+def cmd_coordinator(a: argparse.Namespace) -> int:
+    """The coordinator as its own process (compose): a Zenoh client of the router."""
+    import zenoh
+
+    from agent.session import RouterUnreachableError, wait_for_router, zenoh_config
+    from coordinator.deploy.dockerfaults import make_backend
+    from coordinator.runtime.coordinator import Coordinator
+    from coordinator.runtime.faults import FaultInjector
+
+    cfg = config_from_args(a, "gbp")
+    check_rate(a)
+    cfg = dataclasses.replace(cfg, mode=a.run_mode, rate_hz=a.rate)
+    env = getattr(a, "env_sources", None)
+    for flag, dest in (
+        ("--join-timeout", "join_timeout"),
+        ("--report-timeout", "report_timeout"),
+        ("--router-timeout", "router_timeout"),
+    ):
+        v = getattr(a, dest)
+        if not v > 0:
+            raise ConfigError(f"{source(flag, dest, v, env)}: invalid value {v!r} (seconds, > 0)")
+    import protocol as P
+
+    try:
+        P.join_key(a.run)
+    except P.KeyExprError as e:
+        raise ConfigError(f"{source('--run', 'run', a.run, env)}: {e}") from None
+    schedule = load_faults(a, cfg)
+    backend = make_backend(a.fault_backend, {f.kind for f in schedule})
+    injector = FaultInjector(schedule, cfg.world.robots, backend)
+    try:
+        wait_for_router(tuple(a.connect), a.router_timeout, a.connect_from_env or "--connect")
+    except RouterUnreachableError as e:
+        raise ConfigError(str(e)) from None
+    out = (a.out or Path("runs")) / a.run
+    out.mkdir(parents=True, exist_ok=True)
+    zenoh.init_log_from_env_or("error")
+    session = zenoh.open(zenoh_config(a.zenoh_mode, tuple(a.connect), ()))
+    coord = Coordinator(
+        cfg,
+        session,
+        a.run,
+        out,
+        join_timeout_s=a.join_timeout,
+        report_timeout_s=a.report_timeout,
+        faults=injector,
+    )
+    try:
+        res = coord.execute()
+    finally:
+        coord.close()
+        session.close()
+    path = res.write(out)
+    print_report(res)
+    print_faults(res.to_json())
+    print(f"results: {path}")
+    return 0
