@@ -23,12 +23,12 @@ x-swarm-env: &swarm-env
 services:
   router:
     image: ${GBP_SWARM_IMAGE:-gbp-swarm:latest}
-    command: ["python", "-m", "coordinator.router", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["python", "-m", "coordinator.runtime.router", "--listen", "tcp/0.0.0.0:7447"]
     environment:
       RUST_LOG: ${RUST_LOG:-warn}
     networks: [swarm]
     healthcheck:
-      test: ["CMD", "python", "-m", "coordinator.router", "--health", "--endpoint", "tcp/127.0.0.1:7447"]
+      test: ["CMD", "python", "-m", "coordinator.runtime.router", "--health", "--endpoint", "tcp/127.0.0.1:7447"]
       interval: 2s
       timeout: 3s
       retries: 15

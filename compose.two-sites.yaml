@@ -17,7 +17,7 @@ x-swarm-env: &swarm-env
 x-image: &image ${GBP_SWARM_IMAGE:-gbp-swarm:latest}
 
 x-router-health: &router-health
-  test: ["CMD", "python", "-m", "coordinator.router", "--health", "--endpoint", "tcp/127.0.0.1:7447"]
+  test: ["CMD", "python", "-m", "coordinator.runtime.router", "--health", "--endpoint", "tcp/127.0.0.1:7447"]
   interval: 2s
   timeout: 3s
   retries: 15
@@ -40,7 +40,7 @@ x-agent: &agent
 services:
   router_a:
     image: *image
-    command: ["python", "-m", "coordinator.router", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["python", "-m", "coordinator.runtime.router", "--listen", "tcp/0.0.0.0:7447"]
     environment:
       RUST_LOG: ${RUST_LOG:-warn}
     networks: [site_a, backbone]
@@ -49,7 +49,7 @@ services:
 
   router_b:
     image: *image
-    command: ["python", "-m", "coordinator.router", "--listen", "tcp/0.0.0.0:7447",
+    command: ["python", "-m", "coordinator.runtime.router", "--listen", "tcp/0.0.0.0:7447",
               "--connect", "tcp/router_a:7447"]
     environment:
       RUST_LOG: ${RUST_LOG:-warn}
@@ -76,6 +76,7 @@ services:
       SWARM_COMM_RANGE:
       SWARM_COMM_LOSS:
       SWARM_PARTITIONS:
+      SWARM_SENSOR:
       SWARM_FAULTS:
       SWARM_FAULT_BACKEND:
       SWARM_RUN_MODE:

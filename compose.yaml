@@ -41,12 +41,12 @@ x-image: &image ${GBP_SWARM_IMAGE:-gbp-swarm:latest}
 services:
   router:
     image: *image
-    command: ["python", "-m", "coordinator.router", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["python", "-m", "coordinator.runtime.router", "--listen", "tcp/0.0.0.0:7447"]
     environment:
       RUST_LOG: ${RUST_LOG:-warn}
     networks: [swarm]
     healthcheck:
-      test: ["CMD", "python", "-m", "coordinator.router", "--health", "--endpoint", "tcp/127.0.0.1:7447"]
+      test: ["CMD", "python", "-m", "coordinator.runtime.router", "--health", "--endpoint", "tcp/127.0.0.1:7447"]
       interval: 2s
       timeout: 3s
       retries: 15
@@ -72,6 +72,7 @@ services:
       SWARM_COMM_RANGE:
       SWARM_COMM_LOSS:
       SWARM_PARTITIONS:
+      SWARM_SENSOR:
       SWARM_FAULTS:
       SWARM_FAULT_BACKEND:
       SWARM_RUN_MODE:

@@ -41,7 +41,6 @@ from pathlib import Path
 from typing import Any
 
 
-
 def available() -> bool:
     """Forking a process that has numpy loaded is safe on Linux (not on macOS)."""
     return sys.platform.startswith("linux")

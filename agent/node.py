@@ -46,7 +46,12 @@ from agent.gbp.settings import GBPSettings  # noqa: E402
 from agent.journal import Journal, JournalState, RestoreError, restore  # noqa: E402
 from agent.jsonlog import JsonLog  # noqa: E402
 from agent.robot import Robot  # noqa: E402
-from agent.session import RouterUnreachableError, wait_for_router, zenoh_config  # noqa: E402
+from agent.session import (  # noqa: E402
+    ROUTER_TIMEOUT_HELP,
+    RouterUnreachableError,
+    wait_for_router,
+    zenoh_config,
+)
 from agent.transport import (  # noqa: E402
     DelayLine,
     Inbox,
@@ -583,12 +588,7 @@ def parse_args(argv: list[str] | None) -> AgentConfig:
     p.add_argument("--want-id", type=int, default=None)
     p.add_argument("--join-timeout", type=float, default=60.0)
     p.add_argument("--batch-timeout", type=float, default=30.0)
-    p.add_argument(
-        "--router-timeout",
-        type=float,
-        default=30.0,
-        help="seconds to wait for the router's port to accept connections before failing",
-    )
+    p.add_argument("--router-timeout", type=float, default=30.0, help=ROUTER_TIMEOUT_HELP)
     p.add_argument(
         "--health-file",
         type=Path,

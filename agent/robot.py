@@ -67,20 +67,12 @@ class Robot:
         if settings.calib:
             g.add_variable(self.group, self.k_bs, prior.sensor_calib)
             g.add_variable(self.point, self.k_bm, prior.marker_calib)
-            g.add_factor(
-                F.sensor_prior,
-                K.factor_key(K.F_PRIOR_SENSOR, rid),
-                [self.k_bs],
-                information(prior.sensor_sigma),
-                Z=prior.sensor_calib,
-            )
-            g.add_factor(
-                F.marker_prior,
-                K.factor_key(K.F_PRIOR_MARKER, rid),
-                [self.k_bm],
-                information(prior.marker_sigma),
-                Z=prior.marker_calib,
-            )
+            p = prior
+            for ft, kind, key, Z, sigma in (
+                (F.sensor_prior, K.F_PRIOR_SENSOR, self.k_bs, p.sensor_calib, p.sensor_sigma),
+                (F.marker_prior, K.F_PRIOR_MARKER, self.k_bm, p.marker_calib, p.marker_sigma),
+            ):
+                g.add_factor(ft, K.factor_key(kind, rid), [key], information(sigma), Z=Z)
         self.L_sensor = information(np.full(self.group.dim, settings.calib_sigma))
         self.L_marker = information(np.full(self.point.dim, settings.calib_sigma))
 
@@ -101,7 +93,8 @@ class Robot:
 
     def T_WB(self) -> np.ndarray:
         """(t+1, k, k): each pose's estimate when it left the window, else its current one."""
-        return np.stack([self.exits[k] if k in self.exits else self.pose(k) for k in range(self.t + 1)])
+        ks = range(self.t + 1)
+        return np.stack([self.exits[k] if k in self.exits else self.pose(k) for k in ks])
 
     def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.T_WB(), self.T_BS(), self.t_BM()

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from typing import Any
 
 MODES = ("peer", "client", "router")
+ROUTER_TIMEOUT_HELP = "seconds to wait for the router's port to accept connections before failing"
 
 
 def config_dict(

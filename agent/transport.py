@@ -97,6 +97,9 @@ class LinkView:
 
 @dataclass
 class PeerCounts:
+    """This robot's traffic with one peer: GBP messages and wire bytes each way, and the
+    batches the channel dropped."""
+
     sent_msgs: int = 0
     sent_bytes: int = 0
     recv_msgs: int = 0

@@ -23,8 +23,7 @@ from agent.exchange import incoming, neighbours, outgoing
 from agent.gbp.settings import GBPSettings
 from agent.robot import Robot
 from agent.transport import Inbox
-from coordinator.sim import feed, start_info
-from coordinator.world import World, WorldConfig
+from coordinator.world.simulated import World, WorldConfig
 
 PARTS = ("gbp", "outgoing", "encode", "decode", "incoming")
 
@@ -39,7 +38,7 @@ def main(argv: list[str] | None = None) -> None:
     a = p.parse_args(argv)
     world = World(WorldConfig(robots=a.robots, steps=a.steps, seed=a.seed))
     s = GBPSettings(seed=a.seed, iters_per_step=a.iters)
-    robots = [Robot(i, start_info(world, i), s) for i in range(world.n)]
+    robots = [Robot(i, prior, s) for i, prior in enumerate(world.priors)]
     inboxes = [Inbox() for _ in robots]
     times: dict[str, list[float]] = defaultdict(list)
     counts: list[int] = []
@@ -47,7 +46,7 @@ def main(argv: list[str] | None = None) -> None:
     for t in range(1, a.steps + 1):
         sensing = world.advance()
         for r in robots:
-            feed(r, sensing[r.id])
+            r.sense(sensing[r.id])
         timed = t > a.steps - a.window
         for k in range(a.iters):
             prev = (t, k - 1) if k > 0 else (t - 1, a.iters - 1)

@@ -1,4 +1,4 @@
-"""Benchmark the numba kernels of agent.gbp.kernels against the numpy reference.
+"""Benchmark the numba kernels of agent.kernels against the numpy reference.
 
     python bench/bench_kernels.py [--quick] [--e2e-reps N] [--no-e2e]
 
@@ -30,9 +30,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from agent.gbp import gaussian as g  # noqa: E402
-from agent.gbp import kernels, keys  # noqa: E402
-from agent.gbp.spaces import R3, SE3  # noqa: E402
-from agent.lie import se3  # noqa: E402
+from agent.gbp import keys  # noqa: E402
+from agent.kernels import lie as KL  # noqa: E402
+from agent.kernels import rng as KR  # noqa: E402
+from agent.lie import R3, SE3  # noqa: E402
 
 SIZES = (100, 1000, 10000)
 
@@ -82,8 +83,8 @@ def cases(n: int, rng: np.random.Generator) -> list[tuple[str, Callable, Callabl
                 lambda lam=lam, eta=eta: g.solve(lam, eta),
             )
         )
-    P = se3.random(rng, (n,))
-    X = P @ se3.exp(rng.normal(size=(n, 6)) * 0.3)
+    P = SE3.random(rng, (n,))
+    X = P @ SE3.exp(rng.normal(size=(n, 6)) * 0.3)
     lam6, eta6 = spd(rng, n, 6), rng.normal(size=(n, 6))
     out.append(
         (
@@ -102,7 +103,7 @@ def cases(n: int, rng: np.random.Generator) -> list[tuple[str, Callable, Callabl
         )
     )
     d = rng.normal(size=(n, 6)) * 0.1
-    B = se3.jr_inv(d)
+    B = SE3.jr_inv(d)
     out.append(
         (
             "transport_by_step SE3",
@@ -140,16 +141,17 @@ def cases(n: int, rng: np.random.Generator) -> list[tuple[str, Callable, Callabl
                 ),
             )
         )
-    a = se3.minus(X, P)
-    out.append(("se3.jr_inv", lambda: se3.jr_inv(a), lambda: kernels.jr_inv(6, a)))
-    out.append(("se3.minus", lambda: se3.minus(X, P), lambda: kernels.minus(6, X, P)))
-    out.append(("se3.plus", lambda: se3.plus(P, a), lambda: kernels.plus(P, a)))
+    # the groups' numpy paths (SE3.jr_inv, minus and plus run the kernels on batches)
+    a = SE3.minus(X, P)
+    out.append(("SE3.jr_inv", lambda: SE3._jr_inv(a), lambda: KL.jr_inv(6, a)))
+    out.append(("SE3.minus", lambda: SE3.log(SE3.inverse(P) @ X), lambda: KL.minus(6, X, P)))
+    out.append(("SE3.plus", lambda: P @ SE3.exp(a), lambda: KL.plus(P, a)))
     ek = rng.integers(0, 2**62, n)
     out.append(
         (
             "keys.uniform",
             lambda: keys.uniform(0, ek, 1, 7, 3),
-            lambda: kernels.uniform(0, ek, 1, 7, 3),
+            lambda: KR.uniform(0, ek, 1, 7, 3),
         )
     )
     return out
@@ -184,15 +186,16 @@ import json, sys, time
 import agent.gbp.gaussian as g
 g.USE_KERNELS = sys.argv[1] == "1"
 import numpy as np
-from coordinator.sim import run_gbp, RunConfig
-from coordinator.world import WorldConfig
+from coordinator.runs.config import RunConfig
+from coordinator.runs.inproc import run_gbp
+from coordinator.world.simulated import WorldConfig
 from agent.gbp.settings import GBPSettings
 g.marginal(np.eye(3)[None], np.ones((1, 3)), slice(0, 1), np.r_[1:3])  # load the cache
 t, c = time.perf_counter(), time.process_time()
 cfg = RunConfig(world=WorldConfig(robots=16, steps=15, seed=0), gbp=GBPSettings(robust=False))
 r = run_gbp(cfg)
 print(json.dumps({"wall": time.perf_counter() - t, "cpu": time.process_time() - c,
-                  "final": r["final"]}))
+                  "final": r.final}))
 """
 
 

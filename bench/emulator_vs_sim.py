@@ -19,10 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from agent.gbp.settings import GBPSettings
-from coordinator.channel import ChannelConfig
-from coordinator.launcher import run_emulator
-from coordinator.sim import RunConfig, run_gbp
-from coordinator.world import WorldConfig
+from coordinator.runs.config import RunConfig
+from coordinator.runs.inproc import run_gbp
+from coordinator.runtime.launcher import run_emulator
+from coordinator.world.channel import ChannelConfig
+from coordinator.world.simulated import WorldConfig
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -57,16 +58,15 @@ def main(argv: list[str] | None = None) -> None:
         t0 = time.perf_counter()
         again = run_gbp(cfg)
         t_sims.append(time.perf_counter() - t0)
-        for x, y in zip(sim["_estimates"], again["_estimates"], strict=True):
+        for x, y in zip(sim.estimates, again.estimates, strict=True):
             assert np.array_equal(x, y), "the in-process run is not deterministic"
     t_ref = float(np.mean(t_sims))
-    z = np.load(out / "estimates.npz")
+    assert emu.estimates is not None, "a robot reported no estimates"
     diff = max(
-        float(np.max(np.abs(np.stack([z[f"{k}_{r}"] for r in range(a.robots)]) - ref)))
-        for k, ref in zip(("T_WB", "T_BS", "t_BM"), sim["_estimates"], strict=True)
+        float(np.max(np.abs(e - ref))) for e, ref in zip(emu.estimates, sim.estimates, strict=True)
     )
-    tr = emu["traffic"]
-    mem = emu.get("agent_max_rss_mb", {})
+    tr = emu.traffic
+    mem = emu.extra.get("agent_max_rss_mb", {})
     rows = [
         (
             "command",
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> None:
             " / ".join(f"{t:.1f}" for t in t_sims),
         ),
         ("swarm run wall [s] (incl. start-up)", f"{t_emu:.1f}"),
-        ("  of which joining [s]", f"{emu['join_s']:.1f}"),
+        ("  of which joining [s]", f"{emu.extra['join_s']:.1f}"),
         ("run / sim" + (" (mean of the two)" if a.bracket else ""), f"{t_emu / t_ref:.2f}"),
         ("max |estimate difference|", f"{diff:.1e}"),
         (
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> None:
         ("wire / payload", f"{tr['wire_over_payload']:.2f}"),
         (
             "final T_WB ATE sim / run [m]",
-            f"{sim['final']['T_WB']['ate_m']:.4f} / {emu['final']['T_WB']['ate_m']:.4f}",
+            f"{sim.final['T_WB']['ate_m']:.4f} / {emu.final['T_WB']['ate_m']:.4f}",
         ),
     ]
     print("| quantity | value |\n| --- | --- |")

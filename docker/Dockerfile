@@ -53,8 +53,10 @@ LABEL org.opencontainers.image.title="gbp-swarm" \
 CMD ["swarm-agent"]
 COPY --from=deps /opt/venv /opt/venv
 # The project itself, on top: gbp-swarm[lm] must now be complete (pip check). Then compile
-# the estimator's numba kernels once, here, into the shared cache folder, so that N agents
-# start warm instead of compiling N times; the folder stays writable for any user.
+# the estimator's numba kernels (agent/kernels/) once, here, into the shared cache folder,
+# so that N agents start warm instead of compiling N times: agent.kernels.CACHE_DIR,
+# $NUMBA_CACHE_DIR/gbp-kernels-<hash of agent/kernels/*.py>, checked to be filled. The
+# folder stays writable for any user.
 COPY project/ /tmp/project/
 RUN set -eu; \
     PIP_DISABLE_PIP_VERSION_CHECK=1 pip install --no-cache-dir --no-index --no-deps /tmp/project/*.whl; \
@@ -63,4 +65,6 @@ RUN set -eu; \
     python -c "import zenoh, numpy, gtsam, agent, coordinator, protocol"; \
     mkdir -p "$NUMBA_CACHE_DIR" /journal; \
     python -m agent.warmup; \
+    python -c "import os, agent.kernels as k; d = k.CACHE_DIR; \
+assert d.startswith(os.environ['NUMBA_CACHE_DIR'] + '/') and any(os.scandir(d)), d; print('warm:', d)"; \
     chmod -R a+rwX /var/cache/gbp-swarm /runs /journal

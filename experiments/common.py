@@ -4,14 +4,15 @@
   (default ``experiments/results/``), ``--seeds N`` and, where it makes sense,
   ``--backend inproc|zenoh``; :func:`command_line` is the exact command that ran;
 - runs and their cache: :func:`gbp_run` / :func:`lm_run` run one configuration (in process,
-  or through the Zenoh emulator via :func:`coordinator.launcher.run_emulator`) and keep its
-  ``results.json`` (the results schema of :mod:`coordinator.report`) in a directory named
+  or through the Zenoh emulator via :func:`coordinator.runtime.launcher.run_emulator`) and keep its
+  ``results.json`` (the results schema of :mod:`coordinator.runs.result`) in a directory named
   after the configuration; an interrupted sweep resumes from what is there. A cached run is
   reused only if its stored ``config`` equals the requested one;
 - aggregation over seeds: :func:`mean_std` (sample standard deviation, ``ddof = 1``; 0 for
   one seed) and :func:`aggregate` on the schema's metrics ``M``;
 - outputs: :func:`write_outputs` writes ``NAME.md`` and ``NAME.json`` (numbers, checks, the
-  command line, the git commit) next to the PNGs; :func:`md_table` and :func:`pm` format;
+  command line, the git commit) next to the PNGs, :func:`finish` also prints the page;
+  :func:`md_table` and :func:`pm` format;
 - plots: :func:`plt` (matplotlib on the Agg backend) and :func:`band` (mean with a +-std band);
 - progress: :class:`Bar`, a rich progress bar with one line for the sweep and one for the
   iterations of the run in progress.
@@ -141,31 +142,25 @@ def make_config(
     same_extrinsics: bool = False,
 ) -> RunConfig:
     """The paper's defaults (GBPSettings) with one seed for world, GBP dropout and channel."""
-    return RunConfig(
-        world=WorldConfig(
-            robots=robots,
-            steps=steps,
-            seed=seed,
-            outliers=outliers,
-            same_extrinsics=same_extrinsics,
-        ),
-        gbp=GBPSettings(seed=seed, calib=calib, robust=robust, iters_per_step=iters),
-        channel=ChannelConfig(comm_range=comm_range, loss=loss, seed=seed),
+    world = WorldConfig(
+        robots=robots, steps=steps, seed=seed, outliers=outliers, same_extrinsics=same_extrinsics
     )
+    gbp = GBPSettings(seed=seed, calib=calib, robust=robust, iters_per_step=iters)
+    channel = ChannelConfig(comm_range=comm_range, loss=loss, seed=seed)
+    return RunConfig(world=world, gbp=gbp, channel=channel)
 
 
 def pairs_ever_in_range(world_cfg: WorldConfig, comm_range: float | None) -> float:
     """Share of ordered robot pairs whose link was up at some step (the channel's range gate
     on the true positions after each motion, as ``run_gbp`` counts it)."""
+    from coordinator.runs.inproc import pairs_ever_in_range as share
+
     world = World(world_cfg)
     ch = Channel(ChannelConfig(comm_range=comm_range))
     for _ in range(world_cfg.steps):
         world.advance()
         ch.update(world.positions())
-    n = world.n
-    if ch.ever_up is None or n < 2:
-        return 0.0
-    return float((ch.ever_up.sum() - n) / (n * (n - 1)))
+    return share(ch, world.n)
 
 
 # ----------------------------------------------------------------------------- progress
@@ -318,9 +313,7 @@ def gbp_run(
         from coordinator.runtime.launcher import run_emulator
 
         run = run_emulator(cfg, path / "emulator", progress=bar.emulator if bar else None)
-        run.traffic["pairs_ever_in_range"] = pairs_ever_in_range(
-            cfg.world, cfg.channel.comm_range
-        )
+        run.traffic["pairs_ever_in_range"] = pairs_ever_in_range(cfg.world, cfg.channel.comm_range)
     else:
         from coordinator.runs.inproc import run_gbp
 
@@ -530,6 +523,14 @@ def write_outputs(
         )
     )
     return pmd, pj
+
+
+def finish(*args: Any, **kwargs: Any) -> int:
+    """The end of a script's ``main``: :func:`write_outputs` (same arguments), then the page
+    printed; returns the exit code, 0."""
+    md, _ = write_outputs(*args, **kwargs)
+    print(md.read_text())
+    return 0
 
 
 # ----------------------------------------------------------------------------- plots

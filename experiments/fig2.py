@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from coordinator.metrics import metrics
-from coordinator.world import World
+from coordinator.runs.metrics import metrics
+from coordinator.world.simulated import World
 from experiments import common as C
 
 NAME = "fig2"
@@ -99,8 +99,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     est = C.load_estimates(path)
     world = World(cfg.world)
     gt_S, gt_M = world.T_BS[0], world.t_BM[0]
-    before_S = np.stack([s.sensor_calib for s in world.starts])
-    before_M = np.stack([s.marker_calib for s in world.starts])
+    before_S = np.stack([p.sensor_calib for p in world.priors])
+    before_M = np.stack([p.marker_calib for p in world.priors])
     after_S, after_M = est["T_BS"], est["t_BM"]
     pts = np.concatenate(
         [
@@ -185,11 +185,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "t_BM_after": after_M.tolist(),
         "run": res["config"],
     }
-    md, _ = C.write_outputs(
-        out, NAME, "Fig. 2: calibration of many robots in the body frame", cmd, body, data, chk, t0
-    )
-    print(md.read_text())
-    return 0
+    title = "Fig. 2: calibration of many robots in the body frame"
+    return C.finish(out, NAME, title, cmd, body, data, chk, t0)
 
 
 if __name__ == "__main__":

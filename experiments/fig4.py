@@ -23,12 +23,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from coordinator.baselines.gauss_seidel import GS_OMEGA, SOR_OMEGA, GSSettings, solve_block
-from coordinator.world import World
+from coordinator.runs.config import RunConfig
+from coordinator.runs.inproc import Swarm
+from coordinator.world.simulated import World
 from experiments import common as C
 
 NAME = "fig4"
@@ -86,25 +89,23 @@ def gs_run(  # noqa: ANN001
     relinearise: bool = True,
     blocks: str = "robot",
 ) -> dict[str, Any]:
-    s = GSSettings(
-        omega=omega,
-        calib=cfg.gbp.calib,
-        robust=cfg.gbp.robust,
-        calib_sigma=cfg.gbp.calib_sigma,
-        relinearise=relinearise,
-        blocks=blocks,
-    )
+    s = GSSettings(omega=omega, robust=cfg.gbp.robust, relinearise=relinearise, blocks=blocks)
     kind = ("gs" if omega == 1.0 else "sor") + ("" if relinearise else "lin")
     kind += "" if blocks == "robot" else blocks
     key = f"{kind}{omega:g}_" + C.run_key(cfg, "block") + f"_sw{sweeps}"
-    want = {"world": asdict(cfg.world), "settings": asdict(s), "sweeps": sweeps}
+    # the graph carries the calibration factors of cfg.gbp (calib, calib_sigma)
+    want = {
+        "world": asdict(cfg.world),
+        "gbp": cfg.gbp.model_dump(),
+        "settings": asdict(s),
+        "sweeps": sweeps,
+    }
     want = _jsonable(want)
     bar.start(label)
 
     def compute() -> dict[str, Any]:
-        world = World(cfg.world)
-        sensing = [world.advance() for _ in range(cfg.world.steps)]
-        r = solve_block(world, sensing, sweeps, s, on_sweep=lambda k, _p: bar.iteration(k, sweeps))
+        swarm = Swarm.of(World(cfg.world), cfg.gbp).sense_all()
+        r = solve_block(swarm, sweeps, s, on_sweep=lambda k, _p: bar.iteration(k, sweeps))
         return {k: r[k] for k in ("history", "accepted", "rejected", "omega", "wall_s")}
 
     res = C.cached_json(runs / key, want, compute)
@@ -116,6 +117,20 @@ def _jsonable(x: Any) -> Any:
     import json
 
     return json.loads(json.dumps(x))
+
+
+def gbp_curve(cfg: RunConfig, runs: Path, bar: C.Bar, iters: int, label: str) -> dict[str, Any]:
+    """Whole-graph GBP from the start for ``iters`` iterations (cached), with the metrics
+    after every iteration (``per_iteration``)."""
+    res, _ = C.gbp_run(
+        cfg, runs, bar, batch=True, batch_iters=iters, per_iteration=True, label=label
+    )
+    return res
+
+
+def all_curves(series: list) -> dict[str, list]:
+    """``{"var.field": (seeds, K) curve}`` of every metric of per-iteration histories."""
+    return {f"{v}.{f}": C.curves(series, v, f).tolist() for v, fs in C.FIELDS.items() for f in fs}
 
 
 def first_below(curve: np.ndarray, level: float) -> int | None:
@@ -131,15 +146,7 @@ def run_left(args: Any, bar: C.Bar) -> dict[str, Any]:
     walls: dict[str, list[float]] = {"gbp": [], **{name: [] for name in BLOCK_SOLVERS}, "lm": []}
     for s in range(args.seeds):
         cfg = C.make_config(n, T, s, robust=False)
-        g, _ = C.gbp_run(
-            cfg,
-            runs,
-            bar,
-            batch=True,
-            batch_iters=K,
-            per_iteration=True,
-            label=f"left seed {s}: GBP",
-        )
+        g = gbp_curve(cfg, runs, bar, K, f"left seed {s}: GBP")
         gbp.append(g["per_iteration"])
         walls["gbp"].append(g["wall_s"])
         for nm, (sor, relin, blocks) in BLOCK_SOLVERS.items():
@@ -163,9 +170,7 @@ def run_left(args: Any, bar: C.Bar) -> dict[str, Any]:
     lm_ate = C.mean_std(m["T_WB"]["ate_m"] for m in lm)[0]
     level = 1.1 * lm_ate
     for name, series in (("gbp", gbp), *block.items()):
-        out["curves"][name] = {
-            f"{v}.{f}": C.curves(series, v, f).tolist() for v, fs in C.FIELDS.items() for f in fs
-        }
+        out["curves"][name] = all_curves(series)
         mean = C.curves(series, "T_WB", "ate_m").mean(0)
         out["reach"][name] = first_below(mean, level)
     out["reach_level_m"] = level
@@ -186,21 +191,11 @@ def run_right(args: Any, bar: C.Bar) -> dict[str, Any]:
         finals[name], walls[name] = [], []
         for s in range(args.seeds):
             cfg = C.make_config(n, T, s, robust=True, **kw)
-            g, _ = C.gbp_run(
-                cfg,
-                runs,
-                bar,
-                batch=True,
-                batch_iters=K,
-                per_iteration=True,
-                label=f"right {name} seed {s}",
-            )
+            g = gbp_curve(cfg, runs, bar, K, f"right {name} seed {s}")
             series.append(g["per_iteration"])
             finals[name].append(g["final"])
             walls[name].append(g["wall_s"])
-        curves[name] = {
-            f"{v}.{f}": C.curves(series, v, f).tolist() for v, fs in C.FIELDS.items() for f in fs
-        }
+        curves[name] = all_curves(series)
     return {
         "robots": n,
         "steps": T,
@@ -386,18 +381,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         right = run_right(args, bar)
     chk = checks(left, right)
     plot(left, right, out / f"{NAME}.png")
-    md, _ = C.write_outputs(
-        out,
-        NAME,
-        "Fig. 4: convergence (left) and communication failure (right)",
-        cmd,
-        body_md(left, right, args),
-        {"left": left, "right": right},
-        chk,
-        t0,
-    )
-    print(md.read_text())
-    return 0
+    title = "Fig. 4: convergence (left) and communication failure (right)"
+    body, data = body_md(left, right, args), {"left": left, "right": right}
+    return C.finish(out, NAME, title, cmd, body, data, chk, t0)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ Runs are cached under OUT/runs/; an interrupted run resumes.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -94,48 +94,34 @@ def run(args: Any, bar: C.Bar) -> dict[str, Any]:
         calls = [(C.gbp_run, (cfg, runs), {"backend": args.backend}) for cfg in sweep_order(args)]
         C.prefetch(calls, args.jobs, bar)
     commits: set[str] = set()
+
+    def point(config: Callable[[int], Any], label: str, pairs: bool = False) -> dict[str, Any]:
+        """One point of the figure: the runs ``config(seed)`` of every seed, over seeds."""
+        rs = []
+        for s in range(args.seeds):
+            r, _ = C.gbp_run(config(s), runs, bar, backend=args.backend, label=f"{label} seed {s}")
+            commits.add(made_by(r))
+            rs.append(r)
+        fin = [r["final"] for r in rs]
+        out: dict[str, Any] = {"final": C.aggregate(fin), "per_seed": fin}
+        if pairs:
+            ever = [r["traffic"]["pairs_ever_in_range"] for r in rs]
+            out["pairs_ever_in_range"] = C.mean_std(ever)
+        out["wall_s"] = C.mean_std(r["wall_s"] for r in rs)
+        return out
+
     left: dict[str, Any] = {"dcs": {}, "nodcs": {}}
     for robust, key in ((True, "dcs"), (False, "nodcs")):
         for frac in args.outliers:
-            fin, wall = [], []
-            for s in range(args.seeds):
-                r, _ = C.gbp_run(
-                    outlier_config(args, s, robust, frac),
-                    runs,
-                    bar,
-                    backend=args.backend,
-                    label=f"outliers {frac:.0%} {'DCS' if robust else 'no DCS'} seed {s}",
-                )
-                fin.append(r["final"])
-                commits.add(made_by(r))
-                wall.append(r["wall_s"])
-            left[key][f"{frac:g}"] = {
-                "final": C.aggregate(fin),
-                "per_seed": fin,
-                "wall_s": C.mean_std(wall),
-            }
+            left[key][f"{frac:g}"] = point(
+                lambda s, robust=robust, frac=frac: outlier_config(args, s, robust, frac),
+                f"outliers {frac:.0%} {'DCS' if robust else 'no DCS'}",
+            )
     right: dict[str, Any] = {}
     for rad in args.radii:
-        fin, pairs, wall = [], [], []
-        for s in range(args.seeds):
-            r, _ = C.gbp_run(
-                radius_config(args, s, rad),
-                runs,
-                bar,
-                backend=args.backend,
-                label=f"radius {rlabel(rad)} seed {s}",
-            )
-            fin.append(r["final"])
-            commits.add(made_by(r))
-            pairs.append(r["traffic"]["pairs_ever_in_range"])
-            wall.append(r["wall_s"])
-        right[rlabel(rad)] = {
-            "radius_m": None if math.isinf(rad) else rad,
-            "final": C.aggregate(fin),
-            "per_seed": fin,
-            "pairs_ever_in_range": C.mean_std(pairs),
-            "wall_s": C.mean_std(wall),
-        }
+        right[rlabel(rad)] = {"radius_m": None if math.isinf(rad) else rad} | point(
+            lambda s, rad=rad: radius_config(args, s, rad), f"radius {rlabel(rad)}", pairs=True
+        )
     return {
         "robots": args.robots,
         "steps": args.steps,
@@ -269,18 +255,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         d = run(args, bar)
     chk = checks(d)
     plot(d, out / f"{NAME}.png")
-    md, _ = C.write_outputs(
-        out,
-        NAME,
-        "Fig. 5: outliers (left) and communication radius (right)",
-        cmd,
-        body_md(d, args),
-        d,
-        chk,
-        t0,
-    )
-    print(md.read_text())
-    return 0
+    title = "Fig. 5: outliers (left) and communication radius (right)"
+    return C.finish(out, NAME, title, cmd, body_md(d, args), d, chk, t0)
 
 
 if __name__ == "__main__":

@@ -27,30 +27,44 @@ from experiments import common as C
 
 NAME = "table1"
 
-# Paper, Table I: (Initial, LM w/ calib, Ours w/ calib, Ours w/o calib) per N, per metric
-PAPER: dict[int, dict[str, dict[str, tuple[float | None, ...]]]] = {
-    16: {
-        "T_WB": {"ate_m": (0.432, 0.065, 0.084, 0.093), "are_deg": (7.422, 1.858, 1.970, 2.313)},
-        "T_BS": {"ate_m": (0.080, 0.023, 0.027, None), "are_deg": (8.852, 1.156, 1.268, None)},
-        "t_BM": {"ate_m": (0.085, 0.020, 0.022, None)},
-    },
-    32: {
-        "T_WB": {"ate_m": (0.434, 0.051, 0.062, 0.075), "are_deg": (7.471, 1.742, 1.811, 2.138)},
-        "T_BS": {"ate_m": (0.082, 0.021, 0.025, None), "are_deg": (8.856, 1.035, 1.251, None)},
-        "t_BM": {"ate_m": (0.087, 0.019, 0.022, None)},
-    },
-    64: {
-        "T_WB": {"ate_m": (0.436, 0.043, 0.054, 0.066), "are_deg": (7.402, 1.684, 1.761, 2.082)},
-        "T_BS": {"ate_m": (0.083, 0.020, 0.025, None), "are_deg": (8.810, 0.969, 1.214, None)},
-        "t_BM": {"ate_m": (0.088, 0.018, 0.020, None)},
-    },
-    128: {
-        "T_WB": {"ate_m": (0.434, 0.039, 0.049, 0.060), "are_deg": (7.385, 1.646, 1.732, 2.041)},
-        "T_BS": {"ate_m": (0.085, 0.018, 0.022, None), "are_deg": (8.740, 0.969, 1.202, None)},
-        "t_BM": {"ate_m": (0.087, 0.017, 0.020, None)},
-    },
-}
 METHODS = ("initial", "lm", "gbp_calib", "gbp_nocalib")
+#: The paper's Table I, a row per N and metric: the columns of :data:`METHODS` ("-": no number;
+#: "Ours w/o calib." keeps the factory T_BS, t_BM).
+PAPER_TABLE = """
+16   T_WB ate_m    0.432  0.065  0.084  0.093
+16   T_WB are_deg  7.422  1.858  1.970  2.313
+16   T_BS ate_m    0.080  0.023  0.027  -
+16   T_BS are_deg  8.852  1.156  1.268  -
+16   t_BM ate_m    0.085  0.020  0.022  -
+32   T_WB ate_m    0.434  0.051  0.062  0.075
+32   T_WB are_deg  7.471  1.742  1.811  2.138
+32   T_BS ate_m    0.082  0.021  0.025  -
+32   T_BS are_deg  8.856  1.035  1.251  -
+32   t_BM ate_m    0.087  0.019  0.022  -
+64   T_WB ate_m    0.436  0.043  0.054  0.066
+64   T_WB are_deg  7.402  1.684  1.761  2.082
+64   T_BS ate_m    0.083  0.020  0.025  -
+64   T_BS are_deg  8.810  0.969  1.214  -
+64   t_BM ate_m    0.088  0.018  0.020  -
+128  T_WB ate_m    0.434  0.039  0.049  0.060
+128  T_WB are_deg  7.385  1.646  1.732  2.041
+128  T_BS ate_m    0.085  0.018  0.022  -
+128  T_BS are_deg  8.740  0.969  1.202  -
+128  t_BM ate_m    0.087  0.017  0.020  -
+"""
+
+
+def _paper(table: str) -> dict[int, dict[str, dict[str, tuple[float | None, ...]]]]:
+    """``{N: {var: {field: (one value per method)}}}`` of :data:`PAPER_TABLE`."""
+    out: dict[int, dict[str, dict[str, tuple[float | None, ...]]]] = {}
+    for line in table.strip().splitlines():
+        n, var, field, *values = line.split()
+        row = tuple(None if v == "-" else float(v) for v in values)
+        out.setdefault(int(n), {}).setdefault(var, {})[field] = row
+    return out
+
+
+PAPER = _paper(PAPER_TABLE)
 TITLES = {
     "initial": "Initial",
     "lm": "LM w/ calib.",
@@ -342,11 +356,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "results": per,
         "paper": {str(k): v for k, v in PAPER.items()},
     }
-    md, js = C.write_outputs(
-        out, NAME, "Table I: accuracy against the number of robots", cmd, body, data, chk, t0
-    )
-    print(md.read_text())
-    return 0
+    title = "Table I: accuracy against the number of robots"
+    return C.finish(out, NAME, title, cmd, body, data, chk, t0)
 
 
 if __name__ == "__main__":

@@ -26,10 +26,12 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from agent.gbp.settings import GBPSettings
-from coordinator.mrclam_run import MrclamConfig, default_dataset_path, load, run_inproc, run_map
+from coordinator.baselines.batch_map import run_map
+from coordinator.cli.options import progress_bar
+from coordinator.runs.mrclam import run_inproc
+from coordinator.world.mrclam import MrclamConfig, default_dataset_path, load
 from experiments.common import command_line, git_state
 
 #: Table II of the paper: RMSE ATE [m] on MR.CLAM datasets 1-4 and their average.
@@ -52,41 +54,23 @@ def mark(b: bool) -> str:
 
 
 def run_rows(
-    dataset: Path,
-    duration: float | None,
-    seed: int,
+    base: MrclamConfig,
     iters: int,
-    window: int,
     console: Console,
-    compensate: bool = False,
-    range_sigma_per_m: float = 0.0,
     centralised: bool = True,
-    window_prior: str = "joint",
     lag_every: int | None = LAG_EVERY,
 ) -> tuple[list[dict[str, Any]], int]:
-    """The four rows; returns them and the number of steps. With ``centralised`` each row
-    also gets the batch MAP of the same factors over the whole run (``run_map``) and, unless
-    ``lag_every`` is None, the same MAP with each pose reported ``window`` steps after it
-    was made (``run_map(lag=window)``, solved every ``lag_every`` steps)."""
-    base = MrclamConfig(
-        dataset=dataset,
-        duration=duration,
-        seed=seed,
-        window=window,
-        window_prior=window_prior,
-        compensate=compensate,
-        range_sigma_per_m=range_sigma_per_m,
-    )
+    """The four rows of ``base`` (the data, seed and window; each row sets ``calib``,
+    ``calib_noise`` and ``iters`` GBP iterations per step); returns them and the number of
+    steps. With ``centralised`` each row also gets the batch MAP of the same factors over
+    the whole run (``run_map``) and, unless ``lag_every`` is None, the same MAP with each
+    pose reported ``base.window`` steps after it was made (``run_map(lag=window)``, solved
+    every ``lag_every`` steps)."""
+    window = base.window
     ds = load(base)
     steps = ds.times.shape[0] - 1
     rows = []
-    with Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-    ) as prog:
+    with progress_bar(console) as prog:
         overall = prog.add_task("Table II rows", total=len(ROWS))
         for noise, calib in ROWS:
             cfg = dataclasses.replace(
@@ -95,7 +79,9 @@ def run_rows(
             task = prog.add_task(
                 f"noise {mark(noise)}, auto-calib {mark(calib)}", total=steps * iters
             )
-            res = run_inproc(cfg, ds, lambda k, n, task=task: prog.update(task, completed=k))
+            res = run_inproc(
+                cfg, ds, lambda k, n, task=task: prog.update(task, completed=k)
+            ).to_json()
             cal = res["calibration"]
             rows.append(
                 {
@@ -119,7 +105,7 @@ def run_rows(
                 task = prog.add_task("  centralised MAP", total=steps)
                 m = run_map(
                     cfg, ds, progress=lambda k, n, task=task: prog.update(task, completed=k)
-                )
+                ).to_json()
                 mc = m["calibration"]
                 rows[-1]["map"] = {
                     "ate_m": m["final"]["T_WB"]["ate_m"],
@@ -140,7 +126,7 @@ def run_rows(
                         every=lag_every,
                         lag=window,
                         progress=lambda k, n, task=task: prog.update(task, completed=k),
-                    )
+                    ).to_json()
                     rows[-1]["map_lag"] = {
                         "ate_m": m["final"]["T_WB"]["ate_m"],
                         "are_deg": m["final"]["T_WB"]["are_deg"],
@@ -307,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
         "--window-prior",
         choices=["messages", "joint"],
         default="joint",
-        help="what a timestep leaving the window leaves (see agent/robot_planar.py)",
+        help="what a timestep leaving the window leaves (see agent/window/)",
     )
     p.add_argument(
         "--no-map",
@@ -330,21 +316,18 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    duration = 120.0 if a.quick else None
-    t0 = time.perf_counter()
-    rows, steps = run_rows(
-        dataset,
-        duration,
-        a.seed,
-        a.iters,
-        a.window,
-        console,
-        a.motion_compensation,
-        a.range_sigma_per_m,
-        not a.no_map,
-        a.window_prior,
-        None if a.no_lag_map else LAG_EVERY,
+    base = MrclamConfig(
+        dataset=dataset,
+        duration=120.0 if a.quick else None,  # the first 120 s
+        seed=a.seed,
+        window=a.window,
+        window_prior=a.window_prior,
+        compensate=a.motion_compensation,
+        range_sigma_per_m=a.range_sigma_per_m,
     )
+    t0 = time.perf_counter()
+    lag_every = None if a.no_lag_map else LAG_EVERY
+    rows, steps = run_rows(base, a.iters, console, not a.no_map, lag_every)
     meta = {
         "command": command_line("table2", argv),
         "dataset_name": dataset.name,

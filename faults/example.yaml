@@ -2,7 +2,7 @@
 #   swarm run --robots 8 --steps 16 --iters 10 --faults faults/example.yaml
 #   swarm compose-run --robots 8 --steps 16 --iters 10 --faults faults/example.yaml
 # Steps count from 1; a fault with `for: N` is active at steps at..at+N-1 and lifted at
-# the start of step at+N. See coordinator/faults.py and docs/compose.md.
+# the start of step at+N. See docs/design/faults.md and docs/compose.md.
 faults:
   - {at: 2, for: 3, loss: 30, robots: [0, 1, 2]}          # 30 % loss on three robots
   - {at: 3, for: 4, delay: 40, jitter: 10, robots: [4]}   # 40 +- 10 ms on robot 4

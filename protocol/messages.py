@@ -405,14 +405,20 @@ Measurement = Annotated[np.ndarray, ArraySpec("Measurement", ((None,),))]
 MeasurementSigma = Annotated[np.ndarray, ArraySpec("MeasurementSigma", ((None,),), positive=True)]
 
 
-def _measurement(z: np.ndarray, sigma: np.ndarray) -> None:
-    if not 1 <= len(z) <= 6:
-        raise ValueError(f"z has {len(z)} values (1 to 6)")
-    if z.shape != sigma.shape:
-        raise ValueError(f"z {z.shape} and sigma {sigma.shape} differ in shape")
+class _Measured(WireModel):
+    """A measurement ``z`` (1 to 6 values) with its standard deviations ``sigma``."""
+
+    @model_validator(mode="after")
+    def _check_measurement(self) -> _Measured:
+        z, sigma = self.z, self.sigma  # type: ignore[attr-defined]
+        if not 1 <= len(z) <= 6:
+            raise ValueError(f"z has {len(z)} values (1 to 6)")
+        if z.shape != sigma.shape:
+            raise ValueError(f"z {z.shape} and sigma {sigma.shape} differ in shape")
+        return self
 
 
-class Observation(WireModel):
+class Observation(_Measured):
     """Measurement ``z`` of robot ``target``'s marker by this robot's sensor, with the
     measurement model ``model`` (``range-bearing``: (r, azimuth, elevation), or planar
     (r, bearing); ``range-only``: (r,)); ``sigma`` has the shape of ``z``."""
@@ -422,13 +428,8 @@ class Observation(WireModel):
     sigma: MeasurementSigma
     model: ModelName = "range-bearing"
 
-    @model_validator(mode="after")
-    def _check(self) -> Observation:
-        _measurement(self.z, self.sigma)
-        return self
 
-
-class LandmarkObservation(WireModel):
+class LandmarkObservation(_Measured):
     """Planar measurement ``z`` of landmark ``landmark``, whose world position ``xy`` the
     robot takes as known (real data: the landmarks' surveyed positions), with the model
     ``model`` (as :class:`Observation`)."""
@@ -438,11 +439,6 @@ class LandmarkObservation(WireModel):
     z: Measurement
     sigma: MeasurementSigma
     model: ModelName = "range-bearing"
-
-    @model_validator(mode="after")
-    def _check(self) -> LandmarkObservation:
-        _measurement(self.z, self.sigma)
-        return self
 
 
 class Sense(MessageBase):
@@ -692,7 +688,7 @@ class Bye(MessageBase):
 
 class FaultRequest(MessageBase):
     """Anyone to coordinator (query on ``ctl/fault``): inject one fault into the running
-    swarm. ``spec`` is one entry of a fault schedule (see :mod:`coordinator.faults`), e.g.
+    swarm. ``spec`` is one entry of a fault schedule (see :mod:`coordinator.runtime.faults`), e.g.
     ``{"kill": 3}`` or ``{"loss": 50, "for": 5, "robots": [1, 2]}``; without ``at`` it is
     applied at the next step."""
 

@@ -39,17 +39,21 @@ def docker_ok() -> bool:
 requires_docker = pytest.mark.skipif(not docker_ok(), reason="no Docker Engine")
 
 
-def compose_run(out: Path, *args: str, timeout: float = 900) -> subprocess.CompletedProcess:
+def compose_run(out: Path, options: str, *more: str, timeout: float = 900) -> dict:
+    """``swarm compose-run --out OUT OPTIONS MORE``, which must succeed; its results.json."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}
     env["COLUMNS"] = "120"
-    return subprocess.run(
-        [sys.executable, "-m", "coordinator.cli", "compose-run", "--out", str(out), *args],
+    args = ["compose-run", "--out", str(out), *options.split(), *more]
+    r = subprocess.run(
+        [sys.executable, "-m", "coordinator.cli", *args],
         cwd=ROOT,
         env=env,
         capture_output=True,
         text=True,
         timeout=timeout,
     )
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
+    return json.loads((out / "results.json").read_text())
 
 
 def leftovers(project: str) -> list[str]:
@@ -81,21 +85,8 @@ def agent_logs(out: Path) -> list[list[dict]]:
 @requires_docker
 def test_acceptance_run_with_faults(tmp_path: Path) -> None:
     out = tmp_path / "acceptance"
-    r = compose_run(
-        out,
-        "--robots",
-        "8",
-        "--steps",
-        "16",
-        "--iters",
-        "10",
-        "--seed",
-        "0",
-        "--faults",
-        str(ROOT / "faults" / "acceptance.yaml"),
-    )
-    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
-    res = json.loads((out / "results.json").read_text())
+    schedule = str(ROOT / "faults" / "acceptance.yaml")
+    res = compose_run(out, "--robots 8 --steps 16 --iters 10 --seed 0", "--faults", schedule)
 
     # the run finished: every step, every robot complete at the end
     assert len(res["history"]) == 16
@@ -154,20 +145,7 @@ def test_acceptance_run_with_faults(tmp_path: Path) -> None:
 @requires_docker
 def test_two_sites_with_connected_routers(tmp_path: Path) -> None:
     out = tmp_path / "twosites"
-    r = compose_run(
-        out,
-        "--sites",
-        "2",
-        "--robots",
-        "4",
-        "--steps",
-        "5",
-        "--iters",
-        "5",
-        timeout=600,
-    )
-    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
-    res = json.loads((out / "results.json").read_text())
+    res = compose_run(out, "--sites 2 --robots 4 --steps 5 --iters 5", timeout=600)
     assert len(res["history"]) == 5 and set(res["per_robot_final"]) == {"0", "1", "2", "3"}
     log = (out / "compose.log").read_text()
     assert '"connect": ["tcp/router_a:7447"]' in log  # router_b connects to router_a

@@ -18,16 +18,19 @@ import zenoh
 
 import protocol as P
 from agent.gbp.settings import GBPSettings
-from agent.node import zenoh_config
-from coordinator.channel import ChannelConfig
-from coordinator.launcher import run_emulator
-from coordinator.sim import RunConfig, run_gbp
-from coordinator.world import WorldConfig
+from agent.session import zenoh_config
+from coordinator.runs.config import RunConfig
+from coordinator.runs.inproc import run_gbp
+from coordinator.runtime.launcher import run_emulator
+from coordinator.world.channel import ChannelConfig
+from coordinator.world.simulated import WorldConfig
 
 
-def config(n=6, steps=4, iters=6, dropout=0.0, loss=0.0, comm_range=None, seed=3) -> RunConfig:
+def config(
+    n=6, steps=4, iters=6, dropout=0.0, loss=0.0, comm_range=None, seed=3, sensor="range-bearing"
+) -> RunConfig:
     return RunConfig(
-        world=WorldConfig(robots=n, steps=steps, seed=seed),
+        world=WorldConfig(robots=n, steps=steps, seed=seed, sensor=sensor),
         gbp=GBPSettings(
             seed=seed, dropout_internal=dropout, dropout_external=dropout, iters_per_step=iters
         ),
@@ -35,36 +38,51 @@ def config(n=6, steps=4, iters=6, dropout=0.0, loss=0.0, comm_range=None, seed=3
     )
 
 
-def emulator_estimates(out: Path, n: int) -> tuple[np.ndarray, ...]:
+def assert_same_estimates(ref, out: Path) -> None:
+    """The emulator's ``estimates.npz`` in ``out`` equals the in-process run's estimates."""
     z = np.load(out / "estimates.npz")
-    return tuple(np.stack([z[f"{k}_{r}"] for r in range(n)]) for k in ("T_WB", "T_BS", "t_BM"))
+    n = len(ref.T_WB)
+    est = [np.stack([z[f"{k}_{r}"] for r in range(n)]) for k in ("T_WB", "T_BS", "t_BM")]
+    for a, b in zip(ref, est, strict=True):
+        assert a.shape == b.shape
+        assert np.max(np.abs(a - b)) < 1e-9
 
 
 @pytest.mark.parametrize(
-    "dropout,loss,comm_range,spawn",
+    "sensor,dropout,loss,comm_range,spawn",
     [
-        (0.0, 0.0, None, "fork"),
-        (0.3, 0.0, None, "fork"),
-        (0.0, 0.5, None, "fork"),
-        (0.3, 0.5, 12.0, "fork"),
-        (0.3, 0.5, 12.0, "exec"),
+        ("range-bearing", 0.0, 0.0, None, "fork"),
+        ("range-bearing", 0.3, 0.0, None, "fork"),
+        ("range-bearing", 0.0, 0.5, None, "fork"),
+        ("range-bearing", 0.3, 0.5, 12.0, "fork"),
+        ("range-bearing", 0.3, 0.5, 12.0, "exec"),
+        ("range-only", 0.0, 0.0, None, "fork"),
+        ("range-only", 0.3, 0.5, 12.0, "fork"),
     ],
-    ids=["plain", "dropout30", "loss50", "dropout30-loss50-range12", "exec-agents"],
+    ids=[
+        "plain",
+        "dropout30",
+        "loss50",
+        "dropout30-loss50-range12",
+        "exec-agents",
+        "range-only",
+        "range-only-dropout30-loss50-range12",
+    ],
 )
-def test_emulator_equals_in_process(tmp_path, dropout, loss, comm_range, spawn):
+def test_emulator_equals_in_process(tmp_path, sensor, dropout, loss, comm_range, spawn):
     """Forked agents (the default) and agents started as ``swarm-agent`` commands both
-    reproduce the in-process run."""
-    cfg = config(dropout=dropout, loss=loss, comm_range=comm_range)
+    reproduce the in-process run, with either measurement model."""
+    cfg = config(dropout=dropout, loss=loss, comm_range=comm_range, sensor=sensor)
     ref = run_gbp(cfg)
     res = run_emulator(cfg, tmp_path, spawn=spawn)
-    est = emulator_estimates(tmp_path, cfg.world.robots)
-    for a, b in zip(ref["_estimates"], est, strict=True):
-        assert a.shape == b.shape
-        assert np.max(np.abs(a - b)) < 1e-9
-    assert res["left"] == []
+    assert_same_estimates(ref.estimates, tmp_path)
+    for a, b in zip(ref.estimates, res.estimates, strict=True):
+        np.testing.assert_array_equal(a, b)  # the result's estimates are the file's
+    assert res.extra["left"] == []
+    assert res.config["sensor"] == sensor
     if comm_range is not None:
         # the range really cuts links: fewer pairs than all
-        assert ref["traffic"]["pairs_ever_in_range"] < 1.0
+        assert ref.traffic["pairs_ever_in_range"] < 1.0
 
 
 def test_logs_are_complete_json_lines(tmp_path):
@@ -79,37 +97,46 @@ def test_logs_are_complete_json_lines(tmp_path):
         iters = [r for r in recs if r["kind"] == "iteration"]
         assert len(iters) == cfg.world.steps * cfg.gbp.iters_per_step
         sent = sum(r["sent"] for r in iters)
-        assert sent == res["traffic"]["per_robot"][str(rid)]["sent_msgs"]
+        assert sent == res.traffic["per_robot"][str(rid)]["sent_msgs"]
         assert recs[-1]["kind"] == "bye"
     coord = [json.loads(x) for x in (tmp_path / "coordinator.jsonl").read_text().splitlines()]
     assert coord[-1]["kind"] == "done"
+
+
+def after_step(out: Path, step: int, action):
+    """An ``on_started`` callback: once the coordinator's log in ``out`` says step ``step`` is
+    done, ``action(procs)`` runs (in a thread of its own)."""
+
+    def on_started(procs):
+        def go():
+            log = out / "coordinator.jsonl"
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                if log.exists() and f'"step_done", "step": {step}' in log.read_text():
+                    break
+                time.sleep(0.02)
+            action(procs)
+
+        threading.Thread(target=go, daemon=True).start()
+
+    return on_started
 
 
 def test_killed_agent_is_noticed_and_run_finishes(tmp_path):
     cfg = config(n=5, steps=6, iters=8)
     killed: dict[str, float] = {}
 
-    def killer(procs):
-        def go():
-            # wait until step 2 is under way (the coordinator's log says so), then SIGKILL
-            log = tmp_path / "coordinator.jsonl"
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline:
-                if log.exists() and '"step_done", "step": 2' in log.read_text():
-                    break
-                time.sleep(0.02)
-            os.kill(procs[1].pid, signal.SIGKILL)
-            killed["t"] = time.time()
+    def kill(procs):  # once step 2 is under way
+        os.kill(procs[1].pid, signal.SIGKILL)
+        killed["t"] = time.time()
 
-        threading.Thread(target=go, daemon=True).start()
-
-    res = run_emulator(cfg, tmp_path, on_started=killer)
-    assert len(res["left"]) == 1
-    left = res["left"][0]
+    res = run_emulator(cfg, tmp_path, on_started=after_step(tmp_path, 2, kill))
+    assert len(res.extra["left"]) == 1
+    left = res.extra["left"][0]
     assert left["step"] >= 2
     assert left["t"] - killed["t"] < 1.0  # noticed within a second
-    assert len(res["history"]) == cfg.world.steps
-    assert res["final"]["T_WB"]["ate_m"] < res["initial"]["T_WB"]["ate_m"] * 2
+    assert len(res.history) == cfg.world.steps
+    assert res.final["T_WB"]["ate_m"] < res.initial["T_WB"]["ate_m"] * 2
 
 
 def test_malformed_input_is_logged_and_dropped(tmp_path):
@@ -119,46 +146,37 @@ def test_malformed_input_is_logged_and_dropped(tmp_path):
     ref = run_gbp(cfg)
     run = "fuzzrun"
 
-    def attacker(_procs):
-        def go():
-            log = tmp_path / "coordinator.jsonl"
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline:
-                if log.exists() and '"step_done", "step": 1' in log.read_text():
-                    break
-                time.sleep(0.02)
-            # the launcher's router listens on loopback; find its port in the agent command
-            port = _procs[0].args[_procs[0].args.index("--connect") + 1]
-            s = zenoh.open(zenoh_config("client", (port,), ()))
-            try:
-                good = P.encode(P.Step(step=1))
-                bad = [
-                    b"\x00\x01garbage",
-                    good[:-1],
-                    P.encode(P.Stop(reason="x")).replace(b"\x01", b"\x07", 1),
+    def attack(procs):  # once step 1 is done
+        # the launcher's router listens on loopback; find its port in the agent command
+        port = procs[0].args[procs[0].args.index("--connect") + 1]
+        s = zenoh.open(zenoh_config("client", (port,), ()))
+        try:
+            good = P.encode(P.Step(step=1))
+            bad = [
+                b"\x00\x01garbage",
+                good[:-1],
+                P.encode(P.Stop(reason="x")).replace(b"\x01", b"\x07", 1),
+            ]
+            keys = [P.ctl_key(run, "iterate"), P.ctl_key(run, "links")]
+            for r in range(cfg.world.robots):
+                keys += [
+                    P.sense_key(run, r),
+                    P.gbp_key(run, r, (r + 1) % 3),
+                    P.state_key(run, r),
                 ]
-                keys = [P.ctl_key(run, "iterate"), P.ctl_key(run, "links")]
-                for r in range(cfg.world.robots):
-                    keys += [
-                        P.sense_key(run, r),
-                        P.gbp_key(run, r, (r + 1) % 3),
-                        P.state_key(run, r),
-                    ]
-                for k in keys:
-                    for b in bad:
-                        s.put(k, b)
-                # a batch that claims another sender than its key
-                fake = P.GbpBatch(sender=2, receiver=0, step=1, iteration=0)
-                s.put(P.gbp_key(run, 0, 1), P.encode(fake))
-                time.sleep(0.5)
-            finally:
-                s.close()
-
-        threading.Thread(target=go, daemon=True).start()
+            for k in keys:
+                for b in bad:
+                    s.put(k, b)
+            # a batch that claims another sender than its key
+            fake = P.GbpBatch(sender=2, receiver=0, step=1, iteration=0)
+            s.put(P.gbp_key(run, 0, 1), P.encode(fake))
+            time.sleep(0.5)
+        finally:
+            s.close()
 
     cfg = RunConfig(world=WorldConfig(robots=3, steps=3, seed=3), gbp=cfg.gbp, channel=cfg.channel)
-    res = run_emulator(cfg, tmp_path, run=run, on_started=attacker)
-    assert res["bad_inputs"] > 0
+    res = run_emulator(cfg, tmp_path, run=run, on_started=after_step(tmp_path, 1, attack))
+    assert res.extra["bad_inputs"] > 0
     bad = 0
     for path in (tmp_path / "logs").glob("agent-*.jsonl"):
         recs = [json.loads(x) for x in path.read_text().splitlines()]
@@ -167,6 +185,4 @@ def test_malformed_input_is_logged_and_dropped(tmp_path):
             if r["kind"] == "bad_input":
                 assert r["reason"] and "key" in r
     assert bad >= 3 * 4  # every agent logged each malformed sample on its keys
-    est = emulator_estimates(tmp_path, 3)
-    for a, b in zip(ref["_estimates"], est, strict=True):
-        assert np.max(np.abs(a - b)) < 1e-9
+    assert_same_estimates(ref.estimates, tmp_path)

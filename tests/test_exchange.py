@@ -9,17 +9,16 @@ import numpy as np
 from agent.exchange import incoming, outgoing
 from agent.gbp.settings import GBPSettings
 from agent.robot import Robot
-from coordinator.sim import feed, start_info
-from coordinator.world import World, WorldConfig
+from coordinator.world.simulated import World, WorldConfig
 
 
 def swarm_after_one_iteration(n: int = 5, steps: int = 3) -> list[Robot]:
     world = World(WorldConfig(robots=n, steps=steps, seed=4))
-    robots = [Robot(i, start_info(world, i), GBPSettings(seed=4)) for i in range(n)]
+    robots = [Robot(i, world.priors[i], GBPSettings(seed=4)) for i in range(n)]
     for _ in range(steps):
         sensing = world.advance()
         for r in robots:
-            feed(r, sensing[r.id])
+            r.sense(sensing[r.id])
     for r in robots:
         r.iterate(steps, 0)
     return robots

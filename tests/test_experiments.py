@@ -19,9 +19,10 @@ import pytest
 
 from agent.gbp.settings import GBPSettings
 from coordinator.baselines.gauss_seidel import GSSettings, solve_block
-from coordinator.channel import ChannelConfig
-from coordinator.sim import RunConfig, run_gbp
-from coordinator.world import World, WorldConfig
+from coordinator.runs.config import RunConfig
+from coordinator.runs.inproc import Swarm, run_gbp
+from coordinator.world.channel import ChannelConfig
+from coordinator.world.simulated import World, WorldConfig
 
 
 def _load(path: Path, name: str) -> dict:
@@ -38,6 +39,12 @@ def _checks(d: dict) -> dict[str, dict]:
 SMALL = RunConfig(world=WorldConfig(robots=4, steps=3, seed=1), gbp=GBPSettings(iters_per_step=4))
 
 
+def _whole_graph(robots: int, steps: int, seed: int) -> Swarm:
+    """Every step of a world sensed, no iterations: the graph the batch baselines solve."""
+    world = World(WorldConfig(robots=robots, steps=steps, seed=seed))
+    return Swarm.of(world, GBPSettings(robust=False)).sense_all()
+
+
 def test_callback_changes_nothing() -> None:
     seen = []
     a = run_gbp(SMALL)
@@ -47,11 +54,11 @@ def test_callback_changes_nothing() -> None:
     assert [(s, k, c) for s, k, c, _ in seen] == [
         (t, k, (t - 1) * 4 + k + 1) for t in range(1, 4) for k in range(4)
     ]
-    assert seen[-1][3] == b["final"]
-    for x, y in zip(a["_estimates"], b["_estimates"], strict=True):
+    assert seen[-1][3] == b.final
+    for x, y in zip(a.estimates, b.estimates, strict=True):
         np.testing.assert_array_equal(x, y)
-    assert {k: v for k, v in a.items() if k not in ("wall_s", "_estimates")} == {
-        k: v for k, v in b.items() if k not in ("wall_s", "_estimates")
+    assert {k: v for k, v in a.to_json().items() if k != "wall_s"} == {
+        k: v for k, v in b.to_json().items() if k != "wall_s"
     }
 
 
@@ -59,14 +66,14 @@ def test_batch_schedule() -> None:
     hist = []
     r = run_gbp(SMALL, batch=True, batch_iters=7, on_iteration=lambda i: hist.append(i))
     assert [h.step for h in hist] == [3] * 7 and [h.iteration for h in hist] == list(range(7))
-    assert r["config"]["schedule"] == "batch" and r["config"]["batch_iters"] == 7
-    assert [h["step"] for h in r["history"]] == [3]
-    assert r["final"] != r["initial"]  # it did iterate on the whole graph
+    assert r.config["schedule"] == "batch" and r.config["batch_iters"] == 7
+    assert [h["step"] for h in r.history] == [3]
+    assert r.final != r.initial  # it did iterate on the whole graph
     lost = RunConfig(world=SMALL.world, gbp=SMALL.gbp, channel=ChannelConfig(loss=1.0))
     alone = RunConfig(world=SMALL.world, gbp=SMALL.gbp, channel=ChannelConfig(comm_range=0.0))
     a, b = run_gbp(lost, batch=True, batch_iters=7), run_gbp(alone, batch=True, batch_iters=7)
-    assert a["traffic"]["inter_robot_messages_delivered"] == 0
-    for x, y in zip(a["_estimates"], b["_estimates"], strict=True):
+    assert a.traffic["inter_robot_messages_delivered"] == 0
+    for x, y in zip(a.estimates, b.estimates, strict=True):
         np.testing.assert_array_equal(x, y)
 
 
@@ -166,14 +173,12 @@ def test_block_gauss_seidel_reaches_lm() -> None:
     """Block GS on the whole graph converges to LM's optimum (N=4, T=3: same metrics to
     0.1 %); SOR with omega = 1.5 as well."""
     from coordinator.baselines.lm import solve_lm
-    from coordinator.metrics import metrics
 
-    world = World(WorldConfig(robots=4, steps=3, seed=1))
-    sensing = [world.advance() for _ in range(3)]
-    lm = solve_lm(world, sensing)
-    ref = metrics(lm["T_WB"], lm["T_BS"], lm["t_BM"], *world.truth())
+    lm = _whole_graph(4, 3, 1)
+    solve_lm(lm.graph)  # writes the solution back
+    ref = lm.metrics()
     for omega in (1.0, 1.5):
-        r = solve_block(world, sensing, 40, GSSettings(omega=omega))
+        r = solve_block(_whole_graph(4, 3, 1), 40, GSSettings(omega=omega))
         got = r["history"][-1]
         for v in ref:
             for f in ref[v]:
@@ -190,10 +195,8 @@ def test_linear_block_gauss_seidel_converges_to_the_gauss_newton_step() -> None:
 
     from coordinator.baselines.gauss_seidel import BlockProblem, LinearBlockSolver
 
-    world = World(WorldConfig(robots=4, steps=3, seed=1))
-    sensing = [world.advance() for _ in range(3)]
     for omega in (1.0, 1.5):
-        prob = BlockProblem(world, sensing)
+        prob = BlockProblem(_whole_graph(4, 3, 1).graph)
         solver = LinearBlockSolver(prob, GSSettings(omega=omega, relinearise=False))
         d_star = spla.spsolve(solver.H.tocsc(), -solver.g)
         for _ in range(200):
@@ -201,10 +204,10 @@ def test_linear_block_gauss_seidel_converges_to_the_gauss_newton_step() -> None:
         err = np.max(np.abs(solver.d - d_star)) / np.max(np.abs(d_star))
         assert err <= 1e-9, (omega, err)
         # the estimate is X0 (+) d: poses moved by the step, in the solver's problem
-        assert not np.allclose(prob.P, solver.P0)
+        assert not np.allclose(prob.X["SE3"], solver.X0["SE3"])
     for omega in (1.0, 1.5):
         s = GSSettings(omega=omega, relinearise=False, blocks="variable")
-        solver = LinearBlockSolver(BlockProblem(world, sensing), s)
+        solver = LinearBlockSolver(BlockProblem(_whole_graph(4, 3, 1).graph), s)
         H, g = solver.H, solver.g
         q = [0.0]
         for _ in range(50):
@@ -220,12 +223,10 @@ def test_linear_block_sweep_is_the_block_by_block_update() -> None:
     updating the blocks one after the other, each from the latest values of the others."""
     from coordinator.baselines.gauss_seidel import BlockProblem, LinearBlockSolver
 
-    world = World(WorldConfig(robots=3, steps=2, seed=2))
-    sensing = [world.advance() for _ in range(2)]
     for blocks in ("robot", "variable"):
         for omega in (1.0, 1.5):
             solver = LinearBlockSolver(
-                BlockProblem(world, sensing),
+                BlockProblem(_whole_graph(3, 2, 2).graph),
                 GSSettings(omega=omega, relinearise=False, blocks=blocks),
             )
             H, g = solver.H.toarray(), solver.g
@@ -240,10 +241,7 @@ def test_linear_block_sweep_is_the_block_by_block_update() -> None:
                 )
                 ref[ix] = (1 - omega) * ref[ix] + omega * gs
             assert np.allclose(solver.d, ref, rtol=1e-10, atol=1e-12), (blocks, omega)
-            n_var = sum(
-                len(p) + len(q)
-                for p, q in zip(solver.prob.own_poses, solver.prob.own_points, strict=True)
-            )
+            n_var = sum(len(rows) for own in solver.prob.own for rows in own.values())
             assert solver.n_blocks == (3 if blocks == "robot" else n_var)
 
 

@@ -22,11 +22,11 @@ import protocol as P
 from agent.gbp.keys import uniform
 from agent.gbp.settings import GBPSettings
 from agent.transport import LOSS_TAG, LinkView, link_loss
-from coordinator.channel import Channel, ChannelConfig
-from coordinator.faults import FaultError, FaultInjector, load_schedule, parse_schedule
-from coordinator.launcher import run_emulator
-from coordinator.sim import RunConfig
-from coordinator.world import WorldConfig
+from coordinator.runs.config import RunConfig
+from coordinator.runtime.faults import FaultError, FaultInjector, load_schedule, parse_schedule
+from coordinator.runtime.launcher import run_emulator
+from coordinator.world.channel import Channel, ChannelConfig
+from coordinator.world.simulated import WorldConfig
 
 N, STEPS = 8, 16
 
@@ -175,28 +175,25 @@ def test_agent_and_coordinator_agree_on_impaired_links() -> None:
 # ----------------------------------------------------------------------------- bad settings
 
 
-def swarm(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+def program(module: str, *args: str, env: dict | None, timeout: float):
+    """``python -m module args`` with no SWARM_* setting but those of ``env``."""
     e = {k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}
     e |= env or {}
     return subprocess.run(
-        [sys.executable, "-m", "coordinator.cli", *args],
+        [sys.executable, "-m", module, *args],
         env=e,
         capture_output=True,
         text=True,
         timeout=timeout,
     )
+
+
+def swarm(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    return program("coordinator.cli", *args, env=env, timeout=timeout)
 
 
 def agent(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
-    e = {k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}
-    e |= env or {}
-    return subprocess.run(
-        [sys.executable, "-m", "agent.node", *args],
-        env=e,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+    return program("agent.node", *args, env=env, timeout=timeout)
 
 
 def closed_port() -> int:
@@ -316,7 +313,7 @@ def test_killed_agent_restarts_from_its_journal_and_catches_up(tmp_path: Path) -
         c.world.robots,
         c.world.steps,
     )
-    res = run_emulator(c, tmp_path, faults=sched)
+    res = run_emulator(c, tmp_path, faults=sched).to_json()
     kinds = {f["kind"]: f for f in res["faults"]}
     assert kinds["kill"]["applied_step"] == 3 and kinds["kill"]["lifted_step"] == 5
     assert kinds["kill"]["to_step"] == 4
@@ -349,7 +346,7 @@ def test_killed_agent_restarts_from_its_journal_and_catches_up(tmp_path: Path) -
 def test_paused_agent_is_left_out_and_caught_up(tmp_path: Path) -> None:
     c = cfg(n=4, steps=5, iters=5)
     sched = parse_schedule([{"at": 2, "for": 2, "pause": 1}], 4, 5)
-    res = run_emulator(c, tmp_path, faults=sched)
+    res = run_emulator(c, tmp_path, faults=sched).to_json()
     f = res["faults"][0]
     assert (f["applied_step"], f["lifted_step"]) == (2, 4)
     assert "SIGSTOP" in f["how"]["1"]
@@ -407,7 +404,7 @@ def test_swarm_fault_by_hand(tmp_path: Path) -> None:
 
         threading.Thread(target=go, daemon=True).start()
 
-    res = run_emulator(c, tmp_path, run="handrun", on_started=driver, faults=sched)
+    res = run_emulator(c, tmp_path, run="handrun", on_started=driver, faults=sched).to_json()
     rep = out["replies"]
     code, text = out["refused"][0]  # the command line, in its own process
     assert code == 2 and "refused: fault.kill: robot 9 does not exist (robots 0..3)" in text

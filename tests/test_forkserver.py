@@ -12,7 +12,7 @@ import pytest
 
 from agent import forkserver
 from agent.forkserver import ForkedAgent, ForkServer, ForkServerError
-from coordinator.launcher import agent_env, spawn_agent
+from coordinator.runtime.launcher import agent_env, spawn_agent
 
 pytestmark = pytest.mark.skipif(not forkserver.available(), reason="fork server: Linux only")
 

@@ -8,18 +8,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.factors.base import FactorType
-from agent.factors.priors import PointPrior
+from agent.factors import for_group
 from agent.gbp import keys as K
+from agent.gbp.factor import FactorType
 from agent.gbp.gaussian import transport
 from agent.gbp.graph import F2V, V2F, FactorGraph
 from agent.gbp.settings import GBPSettings
-from agent.gbp.spaces import R2, R3, SE2, SE3, Space
-from agent.lie import se2, se3
+from agent.lie import R2, R3, SE2, SE3, LieGroup
 from agent.robot import Robot
-from coordinator.channel import Channel, ChannelConfig
-from coordinator.sim import feed, start_info
-from coordinator.world import World, WorldConfig
+from coordinator.world.channel import Channel, ChannelConfig
+from coordinator.world.simulated import World, WorldConfig
 
 EXACT = GBPSettings(dropout_internal=0, dropout_external=0, lambda_init=0, robust=False)
 
@@ -35,8 +33,8 @@ def _rand_spd_msg(rng, d):
     return rng.normal(size=d), lam
 
 
-@pytest.mark.parametrize("sp, g", [(SE3, se3), (SE2, se2)], ids=["SE3", "SE2"])
-def test_transport_round_trip_is_second_order(sp: Space, g) -> None:
+@pytest.mark.parametrize("sp", [SE3, SE2], ids=lambda s: s.name)
+def test_transport_round_trip_is_second_order(sp: LieGroup) -> None:
     """p -> X -> p recovers (eta, Lambda) up to O(|a|^2), a = X (-) p: the one-way change
     is first order (|eta' - eta| ~ |a|), the round trip's error second order because
     Jr(a)^-1 Jl(a)^-1 = I + O(|a|^2) and Jr(a)^-1 a = a.
@@ -44,13 +42,13 @@ def test_transport_round_trip_is_second_order(sp: Space, g) -> None:
     Measured: error / |a|^2 = 0.082, 0.091 (SE3) and 0.051, 0.013 (SE2) at |a| = 1e-2,
     1e-3; the error falls 90x (SE3) and 400x (SE2) per decade."""
     rng = np.random.default_rng(0)
-    p = g.exp(rng.normal(size=(1, sp.dim)))
+    p = sp.exp(rng.normal(size=(1, sp.dim)))
     eta, lam = _rand_spd_msg(rng, sp.dim)
     errs = []
     for s in (1e-2, 1e-3):
         u = rng.normal(size=(1, sp.dim))
         a = s * u / np.linalg.norm(u)
-        X = g.plus(p, a)
+        X = sp.plus(p, a)
         e1, l1 = transport(sp, p, eta[None], lam[None], X)
         e2, l2 = transport(sp, X, e1, l1, p)
         err = max(np.abs(e2[0] - eta).max(), np.abs(l2[0] - lam).max())
@@ -61,8 +59,8 @@ def test_transport_round_trip_is_second_order(sp: Space, g) -> None:
     assert errs[1] < errs[0] / 30.0  # second order: ~100x per decade
 
 
-@pytest.mark.parametrize("sp, g", [(SE3, se3), (SE2, se2)], ids=["SE3", "SE2"])
-def test_transport_preserves_the_mean_to_second_order(sp: Space, g) -> None:
+@pytest.mark.parametrize("sp", [SE3, SE2], ids=lambda s: s.name)
+def test_transport_preserves_the_mean_to_second_order(sp: LieGroup) -> None:
     """The transported mean reaches the same group element:
     ``X (+) Lambda'^-1 eta' ~= p (+) Lambda^-1 eta`` for offsets a (X = p (+) a) and means
     mu of size s. The transport is exact to second order (Jr(a)^-1 carries the BCH cross
@@ -75,17 +73,17 @@ def test_transport_preserves_the_mean_to_second_order(sp: Space, g) -> None:
     for s in (1e-2, 1e-3):
         errs = []
         for _ in range(20):
-            p = g.exp(rng.normal(size=(1, sp.dim)))
+            p = sp.exp(rng.normal(size=(1, sp.dim)))
             lam = _spd(rng, sp.dim, 1.0)
             mu = s * rng.normal(size=sp.dim) / np.sqrt(sp.dim)
             eta = lam @ mu
             a = s * rng.normal(size=(1, sp.dim)) / np.sqrt(sp.dim)
-            X = g.plus(p, a)
+            X = sp.plus(p, a)
             e1, l1 = transport(sp, p, eta[None], lam[None], X)
             mu_x = np.linalg.solve(l1[0], e1[0])
-            target = g.plus(p, mu[None])
-            reached = g.plus(X, mu_x[None])
-            errs.append(np.abs(g.minus(reached, target)).max())
+            target = sp.plus(p, mu[None])
+            reached = sp.plus(X, mu_x[None])
+            errs.append(np.abs(sp.minus(reached, target)).max())
         worst[s] = max(errs)
         assert worst[s] < 1.0 * s**3, (s, worst[s])  # measured <= 0.19 s^3
     assert worst[1e-3] < worst[1e-2] / 100.0  # measured ~500x
@@ -95,13 +93,13 @@ def test_transport_uses_inverse_right_jacobian_exactly() -> None:
     """Lambda' = B^T Lambda B, eta' = B^T (eta - Lambda a) with B = Jr(a)^-1 (formula check
     at a large offset, where first- and second-order checks say nothing)."""
     rng = np.random.default_rng(2)
-    p = se3.random(rng, (3,))
+    p = SE3.random(rng, (3,))
     a = rng.normal(size=(3, 6)) * 0.7
-    X = se3.plus(p, a)
+    X = SE3.plus(p, a)
     eta = rng.normal(size=(3, 6))
     lam = np.stack([_spd(rng, 6, 2.0) for _ in range(3)])
     e1, l1 = transport(SE3, p, eta, lam, X)
-    B = se3.jr_inv(se3.minus(X, p))
+    B = SE3.jr_inv(SE3.minus(X, p))
     Bt = np.swapaxes(B, -1, -2)
     np.testing.assert_allclose(l1, Bt @ lam @ B, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(
@@ -110,7 +108,7 @@ def test_transport_uses_inverse_right_jacobian_exactly() -> None:
 
 
 @pytest.mark.parametrize("sp", [R2, R3], ids=lambda s: s.name)
-def test_transport_is_exact_in_euclidean_spaces(sp: Space) -> None:
+def test_transport_is_exact_in_euclidean_spaces(sp: LieGroup) -> None:
     rng = np.random.default_rng(3)
     n, d = 5, sp.dim
     p = rng.normal(size=(n, d))
@@ -130,13 +128,9 @@ def test_transport_is_exact_in_euclidean_spaces(sp: Space) -> None:
 class LinearRelative(FactorType):
     """Test-only linear factor ``r = x2 - x1 - z``, ``J = [-I, I]``."""
 
-    kind = K.F_ODOMETRY
-
-    def __init__(self, space: Space) -> None:
-        self.slots = (space, space)
-        self.res_dim = space.dim
-        self.name = f"test_linear_relative_{space.name}"
-        self.consts = {"z": (space.dim,)}
+    def __init__(self, space: LieGroup) -> None:
+        name = f"test_linear_relative_{space.name}"
+        super().__init__(name, K.F_ODOMETRY, (space, space), space.dim, {"z": (space.dim,)})
 
     def linearise(self, X, c):
         n, d = X[0].shape
@@ -145,13 +139,13 @@ class LinearRelative(FactorType):
 
 
 REL = {"R2": LinearRelative(R2), "R3": LinearRelative(R3)}
-PRIOR = {"R2": PointPrior(R2), "R3": PointPrior(R3)}
+PRIOR = {"R2": for_group(SE2).marker_prior, "R3": for_group(SE3).marker_prior}  # r = x - Z
 
 
 class LinearProblem:
     """A linear-Gaussian problem, as a FactorGraph and as a dense least-squares problem."""
 
-    def __init__(self, sp: Space, n: int, seed: int) -> None:
+    def __init__(self, sp: LieGroup, n: int, seed: int) -> None:
         self.sp, self.n = sp, n
         self.rng = np.random.default_rng(seed)
         self.truth = self.rng.normal(size=(n, sp.dim)) * 3.0
@@ -177,7 +171,7 @@ class LinearProblem:
             g.add_variable(self.sp, self.vkey(i), x0[i])
         for a, (i, z, L) in enumerate(self.priors):
             g.add_factor(
-                PRIOR[self.sp.name], K.factor_key(K.F_PRIOR_MARKER, 0, i, a), [self.vkey(i)], L, z=z
+                PRIOR[self.sp.name], K.factor_key(K.F_PRIOR_MARKER, 0, i, a), [self.vkey(i)], L, Z=z
             )
         for a, (i, j, z, L) in enumerate(self.rels):
             g.add_factor(
@@ -226,7 +220,19 @@ def run_to_convergence(prob: LinearProblem, g: FactorGraph, iters: int) -> tuple
     return x, change
 
 
-def tree_problem(sp: Space, seed: int = 0, n: int = 14) -> LinearProblem:
+def converged(prob: LinearProblem, iters: int, tol: float) -> tuple[FactorGraph, np.ndarray]:
+    """Run exact GBP on ``prob`` for ``iters`` iterations: it must have converged (last
+    change < 1e-12) on the dense solution within ``tol``. Returns the graph and the dense
+    information matrix."""
+    exact, A = prob.dense()
+    g = prob.graph(EXACT)
+    x, change = run_to_convergence(prob, g, iters)
+    assert change < 1e-12
+    assert np.abs(x - exact).max() < tol
+    return g, A
+
+
+def tree_problem(sp: LieGroup, seed: int = 0, n: int = 14) -> LinearProblem:
     prob = LinearProblem(sp, n, seed)
     for i in range(1, n):
         prob.rel(int(prob.rng.integers(0, i)), i, 0.3)
@@ -235,7 +241,7 @@ def tree_problem(sp: Space, seed: int = 0, n: int = 14) -> LinearProblem:
     return prob
 
 
-def loopy_problem(sp: Space, seed: int = 0, side: int = 4) -> LinearProblem:
+def loopy_problem(sp: LieGroup, seed: int = 0, side: int = 4) -> LinearProblem:
     """A side x side grid (right and down neighbours) with diagonal chords; priors on all
     nodes, stronger on the corners."""
     prob = LinearProblem(sp, side * side, seed)
@@ -255,22 +261,20 @@ def loopy_problem(sp: Space, seed: int = 0, side: int = 4) -> LinearProblem:
     return prob
 
 
-def test_unary_factor_message_is_its_potential_only() -> None:
-    """Two priors on one variable (L1 = I at (1, 0), L2 = 3I at (0, 1)): the belief is
-    their product, mean (0.25, 0.75), information 4I, at every iteration."""
+def _two_priors() -> tuple[FactorGraph, int]:
+    """Two priors on one R^2 variable: L1 = I at (1, 0), L2 = 3I at (0, 1)."""
     g = FactorGraph(EXACT)
     v = LinearProblem.vkey(0)
     g.add_variable(R2, v, np.zeros(2))
-    g.add_factor(
-        PRIOR["R2"], K.factor_key(K.F_PRIOR_MARKER, 0, 0, 0), [v], np.eye(2), z=np.array([1.0, 0.0])
-    )
-    g.add_factor(
-        PRIOR["R2"],
-        K.factor_key(K.F_PRIOR_MARKER, 0, 0, 1),
-        [v],
-        3 * np.eye(2),
-        z=np.array([0.0, 1.0]),
-    )
+    for aux, (L, z) in enumerate(((np.eye(2), [1.0, 0.0]), (3 * np.eye(2), [0.0, 1.0]))):
+        g.add_factor(PRIOR["R2"], K.factor_key(K.F_PRIOR_MARKER, 0, 0, aux), [v], L, Z=np.array(z))
+    return g, v
+
+
+def test_unary_factor_message_is_its_potential_only() -> None:
+    """Two priors on one variable (L1 = I at (1, 0), L2 = 3I at (0, 1)): the belief is
+    their product, mean (0.25, 0.75), information 4I, at every iteration."""
+    g, v = _two_priors()
     g.iterate(0, 0)  # first iteration: incoming variable-to-factor messages are still zero
     np.testing.assert_allclose(g.point(R2, v), [0.25, 0.75], atol=1e-12)
     np.testing.assert_allclose(g.vars["R2"].t["b_lam"][0], 4 * np.eye(2), atol=1e-9)
@@ -280,19 +284,7 @@ def test_unary_factor_message_does_not_double_count() -> None:
     """Same graph, later iterations: with the bug the belief's information grows by 4I per
     iteration (8I, 12I, ...) and the mean drifts, since each prior's message echoes back the
     other's."""
-    g = FactorGraph(EXACT)
-    v = LinearProblem.vkey(0)
-    g.add_variable(R2, v, np.zeros(2))
-    g.add_factor(
-        PRIOR["R2"], K.factor_key(K.F_PRIOR_MARKER, 0, 0, 0), [v], np.eye(2), z=np.array([1.0, 0.0])
-    )
-    g.add_factor(
-        PRIOR["R2"],
-        K.factor_key(K.F_PRIOR_MARKER, 0, 0, 1),
-        [v],
-        3 * np.eye(2),
-        z=np.array([0.0, 1.0]),
-    )
+    g, v = _two_priors()
     for k in range(5):
         g.iterate(0, k)
         np.testing.assert_allclose(g.vars["R2"].t["b_lam"][0], 4 * np.eye(2), atol=1e-9)
@@ -303,7 +295,7 @@ def test_unary_factor_message_does_not_double_count() -> None:
 
 
 @pytest.mark.parametrize("sp", [R2, R3], ids=lambda s: s.name)
-def test_tree_means_and_marginals_are_exact(sp: Space) -> None:
+def test_tree_means_and_marginals_are_exact(sp: LieGroup) -> None:
     """Tree of 14 variables, 13 relative factors, 3 priors, random full information
     matrices: GBP means equal the dense solve and belief precisions equal the exact
     marginal precisions (inverse diagonal blocks of the covariance).
@@ -313,11 +305,7 @@ def test_tree_means_and_marginals_are_exact(sp: Space) -> None:
     of every Schur complement, accumulated along the tree). Without the fix: mean error
     0.07-0.11, precisions off by 130-170 %."""
     prob = tree_problem(sp)
-    exact, A = prob.dense()
-    g = prob.graph(EXACT)
-    x, change = run_to_convergence(prob, g, 40)
-    assert change < 1e-12
-    assert np.abs(x - exact).max() < 1e-9
+    g, A = converged(prob, 40, 1e-9)
     cov = np.linalg.inv(A)
     d = sp.dim
     vs = g.vars[sp.name]
@@ -328,18 +316,13 @@ def test_tree_means_and_marginals_are_exact(sp: Space) -> None:
 
 
 @pytest.mark.parametrize("sp", [R2, R3], ids=lambda s: s.name)
-def test_loopy_means_are_exact_at_convergence(sp: Space) -> None:
+def test_loopy_means_are_exact_at_convergence(sp: LieGroup) -> None:
     """4 x 4 grid with chords (16 variables, 24 + 5 relative factors, 16 priors): at
     convergence loopy GBP means are exact for Gaussians (Weiss & Freeman 2001).
 
     Measured with the unary fix (seeds 0-2): converged (change < 1e-13) after 114-146
     iterations, mean error 7e-15. Without the fix: mean error 0.11-0.33."""
-    prob = loopy_problem(sp)
-    exact, _ = prob.dense()
-    g = prob.graph(EXACT)
-    x, change = run_to_convergence(prob, g, 200)
-    assert change < 1e-12
-    assert np.abs(x - exact).max() < 1e-6
+    converged(loopy_problem(sp), 200, 1e-6)
 
 
 def test_regulariser_does_not_change_the_fixed_point() -> None:
@@ -378,7 +361,7 @@ def _single_prior(settings: GBPSettings):
     v = LinearProblem.vkey(0)
     g.add_variable(R2, v, np.zeros(2))
     g.add_factor(
-        PRIOR["R2"], K.factor_key(K.F_PRIOR_MARKER, 0, 0), [v], np.eye(2), z=np.array([1.0, 1.0])
+        PRIOR["R2"], K.factor_key(K.F_PRIOR_MARKER, 0, 0), [v], np.eye(2), Z=np.array([1.0, 1.0])
     )
     return g, v, g.blocks[PRIOR["R2"].name].t
 
@@ -387,7 +370,7 @@ def _set_next_energy(g, v, t, target: float) -> None:
     """Move the prior's measurement so that the next linearisation (at the variable's
     current point, L = I) has energy exactly ``target``."""
     x = g.point(R2, v)
-    t["c_z"][0] = x - np.array([0.6, 0.8]) * np.sqrt(target)
+    t["c_Z"][0] = x - np.array([0.6, 0.8]) * np.sqrt(target)
 
 
 @pytest.mark.parametrize("lambda_max", [10.0, None], ids=["capped", "paper"])
@@ -476,11 +459,11 @@ def test_dropped_messages_are_transported_on_a_manifold() -> None:
     world = World(WorldConfig(robots=3, steps=2, seed=2))
     s = GBPSettings(dropout_internal=0, dropout_external=0, robust=False)
     g = FactorGraph(s)
-    robots = [Robot(i, start_info(world, i), s, g) for i in range(3)]
+    robots = [Robot(i, world.priors[i], s, g) for i in range(3)]
     for t in (1, 2):
         step = world.advance()
         for r in robots:
-            feed(r, step[r.id])
+            r.sense(step[r.id])
         for k in range(3):
             g.iterate(t, k)
             g.deliver_local(t, k, lambda a, b, *_: np.ones(len(a), bool))
@@ -506,7 +489,7 @@ def _count_drops(g: FactorGraph, prob: LinearProblem, p: float, iters: int, step
     pb = g.blocks[PRIOR[prob.sp.name].name].t
     n_drop = n_all = 0
     for it in range(iters):
-        pb["c_z"][:] += prob.rng.normal(size=pb["c_z"].shape) * 0.1
+        pb["c_Z"][:] += prob.rng.normal(size=pb["c_Z"].shape) * 0.1
         before = {c: es[c].copy() for c in ("f2v_in_eta", "v2f_in_eta")}
         g.iterate(step, it)
         for direction, pre in ((F2V, "f2v"), (V2F, "v2f")):
@@ -595,6 +578,9 @@ def _hand_deliver(graphs: dict[int, FactorGraph], t: int, k: int, link_ok) -> in
     return n
 
 
+RB = for_group(SE3).observes("range-bearing").name
+
+
 def test_shared_graph_equals_per_robot_graphs_with_remote_messages() -> None:
     """N = 4 robots, 3 steps, 10 iterations per step, paper settings (30 % internal and
     external dropout, DCS, capped regulariser) and a lossy channel (25 %): one shared
@@ -606,8 +592,8 @@ def test_shared_graph_equals_per_robot_graphs_with_remote_messages() -> None:
     world = World(WorldConfig(robots=n, steps=steps, seed=4))
     s = GBPSettings(seed=5)
     shared = FactorGraph(s)
-    robots_sh = [Robot(i, start_info(world, i), s, shared) for i in range(n)]
-    robots_sep = [Robot(i, start_info(world, i), s) for i in range(n)]
+    robots_sh = [Robot(i, world.priors[i], s, shared) for i in range(n)]
+    robots_sep = [Robot(i, world.priors[i], s) for i in range(n)]
     graphs = {r.id: r.graph for r in robots_sep}
     ch_sh, ch_sep = _lossy_channel(), _lossy_channel()
     n_sh = n_sep = n_obs = 0
@@ -616,8 +602,8 @@ def test_shared_graph_equals_per_robot_graphs_with_remote_messages() -> None:
         sensing = world.advance()
         n_obs += sum(len(x.observations) for x in sensing)
         for r_sh, r_sep in zip(robots_sh, robots_sep, strict=True):
-            feed(r_sh, sensing[r_sh.id])
-            feed(r_sep, sensing[r_sep.id])
+            r_sh.sense(sensing[r_sh.id])
+            r_sep.sense(sensing[r_sep.id])
         pos = world.T_WB[-1][:, :3, 3]
         ch_sh.update(pos)
         ch_sep.update(pos)
@@ -626,11 +612,7 @@ def test_shared_graph_equals_per_robot_graphs_with_remote_messages() -> None:
             n_sh += shared.deliver_local(t, k, ch_sh.delivered)
             for g in graphs.values():
                 g.iterate(t, k)
-            rb = [
-                g.blocks["range_bearing_3d"]
-                for g in graphs.values()
-                if "range_bearing_3d" in g.blocks
-            ]
+            rb = [g.blocks[RB] for g in graphs.values() if RB in g.blocks]
             active = max(active, sum(int(np.isfinite(b.t["E"]).sum()) for b in rb))
             n_sep += _hand_deliver(graphs, t, k, ch_sep.delivered)
     assert n_obs >= 10  # measured 17 observations in 3 steps

@@ -11,13 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import protocol as P
 from agent.gbp.settings import GBPSettings
 from agent.journal import Journal, RestoreError, restore, snapshot
 from agent.node import Agent, AgentConfig
 from agent.robot import Robot
-from coordinator.process import sense_message
-from coordinator.sim import feed, start_info
-from coordinator.world import World, WorldConfig
+from coordinator.world.simulated import World, WorldConfig
 
 RUN, INSTANCE, RID = "jrun", "inst-1", 1
 
@@ -28,7 +27,7 @@ def world_and_sensing(steps: int = 5):
 
 
 def make_robot(world: World, settings: GBPSettings) -> Robot:
-    return Robot(RID, start_info(world, RID), settings)
+    return Robot(RID, world.priors[RID], settings)
 
 
 def same_graph(a: Robot, b: Robot) -> None:
@@ -47,14 +46,14 @@ def run_original(tmp: Path, crash_after_sense: bool = True):
     j = Journal(tmp)
     j.reset(RUN, INSTANCE, RID)
     for t in range(1, 5):
-        feed(r, sensing[t - 1][RID])
-        j.add_sense(sense_message(sensing[t - 1][RID]))
+        r.sense(sensing[t - 1][RID])
+        j.add_sense(sensing[t - 1][RID])
         for k in range(settings.iters_per_step):
             r.iterate(t, k)
         j.save_state(r)
     if crash_after_sense:
-        feed(r, sensing[4][RID])
-        j.add_sense(sense_message(sensing[4][RID]))
+        r.sense(sensing[4][RID])
+        j.add_sense(sensing[4][RID])
     return world, sensing, settings, r
 
 
@@ -78,7 +77,7 @@ def test_journal_round_trip_rebuilds_the_graph_exactly(tmp_path: Path) -> None:
     assert (st.run, st.instance, st.robot) == (RUN, INSTANCE, RID)
     assert [s.step for s in st.senses] == [1, 2, 3, 4, 5]
     assert st.state_step == 4 and st.last_step == 5
-    assert st.senses[2] == sense_message(sensing[2][RID])  # bit-exact on the wire
+    assert st.senses[2] == sensing[2][RID]  # bit-exact on the wire
 
     agent = restarted_agent(tmp_path, world, settings)
     rebuilt = agent.robot
@@ -98,11 +97,11 @@ def test_journal_without_checkpoint_replays_the_sensing(tmp_path: Path) -> None:
     settings = GBPSettings(seed=3, iters_per_step=5)
     j = Journal(tmp_path)
     j.reset(RUN, INSTANCE, RID)
-    j.add_sense(sense_message(sensing[0][RID]))
+    j.add_sense(sensing[0][RID])
     agent = restarted_agent(tmp_path, world, settings)
     assert agent.robot.t == 1
     fresh = make_robot(world, settings)
-    feed(fresh, sensing[0][RID])
+    fresh.sense(sensing[0][RID])
     same_graph(fresh, agent.robot)
 
 
@@ -133,7 +132,7 @@ def test_a_truncated_sense_file_ends_the_replay_there(tmp_path: Path) -> None:
 def test_restore_refuses_a_graph_of_another_structure(tmp_path: Path) -> None:
     world, sensing, settings, original = run_original(tmp_path, crash_after_sense=False)
     other = make_robot(world, settings)
-    feed(other, sensing[0][RID])
+    other.sense(sensing[0][RID])
     with pytest.raises(RestoreError):
         restore(other, snapshot(original))
 
@@ -142,46 +141,48 @@ def test_planar_window_checkpoint_restores_onto_a_replayed_graph() -> None:
     """A planar robot whose window has slid (joint priors in its graph): replaying the
     same sensing without iterating builds a graph of the same structure, and restoring
     the checkpoint onto it gives back every column, the priors' constants included."""
-    from agent.lie import se2
-    from agent.robot import StartInfo
-    from agent.robot_planar import LandmarkObs, PlanarRobot
+    from agent.lie import SE2
 
     rng = np.random.default_rng(3)
-    start = StartInfo(
-        np.eye(3),
-        np.array([0.01, 0.01, 0.02]),
-        se2.exp(np.array([0.02, -0.01, 0.1])),
-        np.array([0.05, 0.05, 0.17]),
-        np.zeros(2),
-        np.array([0.05, 0.05]),
+    start = P.Prior(
+        start_pose=np.eye(3),
+        start_sigma=np.array([0.01, 0.01, 0.02]),
+        sensor_calib=SE2.exp(np.array([0.02, -0.01, 0.1])),
+        sensor_sigma=np.array([0.05, 0.05, 0.17]),
+        marker_calib=np.zeros(2),
+        marker_sigma=np.array([0.05, 0.05]),
     )
     s = GBPSettings(iters_per_step=5)
+    odo_sigma = np.array([0.05, 0.01, 0.09])
     steps = []
     for t in range(1, 13):
-        Z = se2.exp(np.array([0.3, 0.0, 0.1]) + rng.normal(size=3) * 0.01)
-        lms = [
-            LandmarkObs(
-                7, np.array([4.0, 1.0]), np.array([3.0 + 0.1 * t, 0.2]), np.array([0.08, 0.035])
-            )
-        ]
-        steps.append((t, (Z, np.array([0.05, 0.01, 0.09])), lms))
-    live = PlanarRobot(0, start, s, window=4)
-    for t, odo, lms in steps:
-        live.sense(t, odo, [], [], landmarks=lms)
+        Z = SE2.exp(np.array([0.3, 0.0, 0.1]) + rng.normal(size=3) * 0.01)
+        lm = P.LandmarkObservation(
+            landmark=7,
+            xy=np.array([4.0, 1.0]),
+            z=np.array([3.0 + 0.1 * t, 0.2]),
+            sigma=np.array([0.08, 0.035]),
+        )
+        steps.append(
+            P.Sense(robot=0, step=t, odometry=P.Odometry(T=Z, sigma=odo_sigma), landmarks=[lm])
+        )
+    live = Robot(0, start, s, window=4)
+    for msg in steps:
+        live.sense(msg)
         for k in range(s.iters_per_step):
-            live.iterate(t, k)
+            live.iterate(msg.step, k)
     assert any(name.startswith("marginal_prior") for name in live.graph.blocks)
     arrays = snapshot(live)
-    again = PlanarRobot(0, start, s, window=4)
-    for t, odo, lms in steps:
-        again.sense(t, odo, [], [], landmarks=lms)
+    again = Robot(0, start, s, window=4)
+    for msg in steps:
+        again.sense(msg)
     restore(again, arrays)
     for name, a in snapshot(again).items():
         np.testing.assert_array_equal(a, arrays[name], err_msg=name)
     for t in (13, 14):
-        Z = se2.exp(np.array([0.3, 0.0, 0.1]))
+        Z = SE2.exp(np.array([0.3, 0.0, 0.1]))
         for r in (live, again):
-            r.sense(t, (Z, np.array([0.05, 0.01, 0.09])), [], [])
+            r.sense(P.Sense(robot=0, step=t, odometry=P.Odometry(T=Z, sigma=odo_sigma)))
             for k in range(s.iters_per_step):
                 r.iterate(t, k)
     np.testing.assert_array_equal(live.T_WB(), again.T_WB())

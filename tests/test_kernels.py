@@ -1,5 +1,5 @@
-"""The numba kernels (agent.gbp.kernels, dispatched by agent.gbp.gaussian) against the numpy
-reference (``gaussian.*_numpy``, agent.lie, agent.gbp.keys).
+"""The numba kernels (agent.kernels, dispatched by agent.gbp.gaussian and agent.lie) against
+the numpy reference (``gaussian.*_numpy``, agent.lie's numpy code, agent.gbp.keys).
 
 Tolerances: on well-conditioned inputs the kernels agree with numpy to rounding
 (measured <= ~1e-15 relative, normwise); ``TOL = 1e-12``. On rank-deficient blocks
@@ -29,9 +29,10 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from agent.gbp import gaussian as g
-from agent.gbp import kernels, keys
-from agent.gbp.spaces import R2, R3, SE2, SE3
-from agent.lie import se2, se3, so3
+from agent.gbp import keys
+from agent.kernels import lie as KL
+from agent.kernels import rng as KR
+from agent.lie import R2, R3, SE2, SE3, se2, se3, so3
 
 TOL = 1e-12
 RANK_TOL = 1e-8
@@ -102,16 +103,16 @@ def axis_angle(rng: np.random.Generator, n: int, angles: list[float]) -> np.ndar
 
 def se3_pairs(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Points P and X = P Exp(a) with Log(P^-1 X) at every branch of so3/se3."""
-    P = se3.random(rng, (n,), t_scale=3.0)
+    P = SE3.random(rng, (n,), t_scale=3.0)
     a = np.concatenate([rng.normal(size=(n, 3)) * 2.0, axis_angle(rng, n, SO3_ANGLES)], 1)
-    return P, P @ se3.exp(a)
+    return P, P @ SE3.exp(a)
 
 
 def se2_pairs(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
-    P = se2.exp(rng.normal(size=(n, 3)) * 2.0)
+    P = SE2.exp(rng.normal(size=(n, 3)) * 2.0)
     th = np.asarray(SE2_ANGLES)[rng.integers(0, len(SE2_ANGLES), n)]
     a = np.concatenate([rng.normal(size=(n, 2)) * 2.0, th[:, None]], 1)
-    return P, P @ se2.exp(a)
+    return P, P @ SE2.exp(a)
 
 
 def pairs(space, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -129,9 +130,12 @@ def message(rng: np.random.Generator, n: int, D: int) -> tuple[np.ndarray, np.nd
 # ------------------------------------------------------------------------------ constants
 def test_constants_match_reference() -> None:
     assert g.JITTER == 1e-9 and g.JITTER_ABS == 1e-12
-    assert kernels.SO3_SMALL == so3._SMALL
-    assert kernels.SE3_SMALL == se3._SMALL
-    assert kernels.SE2_SMALL == se2._SMALL
+    assert KL.SO3_SMALL == so3._SMALL
+    assert KL.SE3_SMALL == se3._SMALL
+    assert KL.SE2_SMALL == se2._SMALL
+    assert KL.SE2_MID == se2._MID
+    # SO3_ANGLES above straddles both (Jr^-1's series, Log's symmetric branch)
+    assert KL.SO3_JRINV_SMALL == so3._JRINV_SMALL and KL.SO3_LOG_NEAR_PI == so3._LOG_NEAR_PI
     assert g.USE_KERNELS
 
 
@@ -376,20 +380,22 @@ def test_factor_messages_match_engine_loop() -> None:
 
 
 # ------------------------------------------------------------------------------ Lie helpers
+@pytest.mark.parametrize("group", [SE3, SE2], ids=lambda s: s.name)
 @FAST
 @given(seed=st.integers(0, 2**32 - 1))
-def test_lie_kernels(seed: int) -> None:
+def test_lie_kernels(group, seed: int) -> None:
+    """The compiled plus, minus and Jr^-1 (what the groups dispatch (n, ...) stacks to, as
+    compared here) against the groups' numpy code: ``Log(X^-1 Y)``, ``X Exp(d)`` and the
+    closed-form (SE(3)) or inverted (SE(2)) ``Jr^-1``."""
     rng = np.random.default_rng(seed)
-    P, X = se3_pairs(rng, 64)
-    assert rel(kernels.minus(6, X, P), se3.minus(X, P)) < TOL
-    a = se3.minus(X, P)
-    assert rel(kernels.jr_inv(6, a), se3.jr_inv(a)) < TOL
-    assert rel(kernels.plus(P, a), se3.plus(P, a)) < TOL
-    P2, X2 = se2_pairs(rng, 64)
-    assert rel(kernels.minus(3, X2, P2), se2.minus(X2, P2)) < TOL
-    a2 = se2.minus(X2, P2)
-    assert rel(kernels.jr_inv(3, a2), se2.jr_inv(a2)) < TOL
-    assert rel(kernels.plus(P2, a2), se2.plus(P2, a2)) < TOL
+    P, X = pairs(group, rng, 64)
+    a = group.log(group.inverse(P) @ X)
+    assert rel(KL.minus(group.dim, X, P), a) < TOL
+    assert rel(group.minus(X, P), a) < TOL
+    assert rel(KL.jr_inv(group.dim, a), group._jr_inv(a)) < TOL
+    assert rel(group.jr_inv(a), group._jr_inv(a)) < TOL
+    assert rel(KL.plus(P, a), P @ group.exp(a)) < TOL
+    assert rel(group.plus(P, a), P @ group.exp(a)) < TOL
 
 
 def test_uniform_bitwise() -> None:
@@ -398,11 +404,11 @@ def test_uniform_bitwise() -> None:
     cases = [(7, ek, 1, 3, 29), (0, ek), (ek, ek[::-1], 2), (1, 2, 3), (ek.reshape(50, 100), 5)]
     cases += [(ek[:, None], ek[None, :10]), (np.uint64(2**63 + 5), ek), (ek[::2],)]
     for parts in cases:
-        a, b = kernels.uniform(*parts), keys.uniform(*parts)
+        a, b = KR.uniform(*parts), keys.uniform(*parts)
         assert a.shape == b.shape and np.array_equal(a, b)
     for seed, direction, step, it in ((7, 1, 3, 29), (-3, 0, 0, 0), (2**40, 1, 10**6, 5)):
         for e in (ek, ek[::3], ek[:0]):
-            a = kernels.uniform_edges(seed, e, direction, step, it)
+            a = KR.uniform_edges(seed, e, direction, step, it)
             assert np.array_equal(a, keys.uniform(seed, e, direction, step, it))
 
 
@@ -448,10 +454,10 @@ def test_determinism_batch_size_and_position() -> None:
 
     _check_batch_invariant(fused, [J, L, Lr, w, lam, *in_lam, *in_eta], n)
     P, X = se3_pairs(rng, n)
-    a = se3.minus(X, P)
-    _check_batch_invariant(lambda a: (kernels.jr_inv(6, a),), [a], n)
-    _check_batch_invariant(lambda X, P: (kernels.minus(6, X, P),), [X, P], n)
-    _check_batch_invariant(lambda P, a: (kernels.plus(P, a),), [P, a], n)
+    a = SE3.minus(X, P)
+    _check_batch_invariant(lambda a: (KL.jr_inv(6, a),), [a], n)
+    _check_batch_invariant(lambda X, P: (KL.minus(6, X, P),), [X, P], n)
+    _check_batch_invariant(lambda P, a: (KL.plus(P, a),), [P, a], n)
 
 
 @FAST

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.datasets.mrclam import (
+from coordinator.world.datasets.mrclam import (
     DatasetError,
     PlanarDataset,
     RawDataset,

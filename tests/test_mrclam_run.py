@@ -11,18 +11,13 @@ import numpy as np
 import pytest
 
 from agent.gbp.settings import GBPSettings
-from agent.lie import se2
+from agent.lie import SE2
 from coordinator import cli
-from coordinator.mrclam_run import (
-    MrclamConfig,
-    MrclamScenario,
-    load,
-    run_inproc,
-    run_map,
-    run_zenoh,
-    write_outputs,
-    yaw_quaternion,
-)
+from coordinator.baselines.batch_map import run_map
+from coordinator.runs.mrclam import run_inproc, write_outputs, yaw_quaternion
+from coordinator.runs.result import RunResult
+from coordinator.runtime.launcher import run_mrclam
+from coordinator.world.mrclam import MrclamConfig, MrclamScenario, load
 from tests.test_mrclam import _corrupt, _make
 
 
@@ -41,15 +36,15 @@ def test_scenario_on_synthetic_data(tmp_path: Path) -> None:
     sc = MrclamScenario(ds, cfg)
     assert (sc.n, sc.steps, sc.subjects) == (2, 10, [1, 2])
     # the given sensor calibration is the identity perturbed per robot, from the seed
-    given = np.stack([s.sensor_calib for s in sc.starts])
-    again = np.stack([s.sensor_calib for s in MrclamScenario(ds, cfg).starts])
+    given = np.stack([s.sensor_calib for s in sc.priors])
+    again = np.stack([s.sensor_calib for s in MrclamScenario(ds, cfg).priors])
     np.testing.assert_array_equal(given, again)
-    off = se2.log(given)
+    off = SE2.log(given)
     assert np.all(np.abs(off) > 0) and np.all(np.abs(off[:, :2]) < 0.3)
     clean = MrclamScenario(ds, MrclamConfig(dataset=folder, seed=5))
-    np.testing.assert_array_equal(clean.starts[0].sensor_calib, np.eye(3))
-    np.testing.assert_allclose(sc.starts[0].sensor_sigma, [0.05, 0.05, np.radians(10)])
-    np.testing.assert_array_equal(sc.starts[1].start_pose, sc.gt[1, 0])
+    np.testing.assert_array_equal(clean.priors[0].sensor_calib, np.eye(3))
+    np.testing.assert_allclose(sc.priors[0].sensor_sigma, [0.05, 0.05, np.radians(10)])
+    np.testing.assert_array_equal(sc.priors[1].start_pose, sc.gt[1, 0])
     steps = [sc.advance() for _ in range(sc.steps)]
     s1 = steps[0]  # grid time 1: robot 1 sees robot 2 and landmark 6
     assert [o.target for o in s1[0].observations] == [1]
@@ -58,7 +53,7 @@ def test_scenario_on_synthetic_data(tmp_path: Path) -> None:
     assert [(lm.landmark, lm.xy.tolist()) for lm in s1[0].landmarks] == [(6, [1.0, 2.0])]
     assert [lm.landmark for lm in steps[2][0].landmarks] == [7]
     assert [o.target for o in steps[4][1].observations] == [0]  # robot 2 sees robot 1 at 105
-    np.testing.assert_allclose(steps[0][0].odometry.T, se2.from_xytheta(*ds.robots[0].odometry[0]))
+    np.testing.assert_allclose(steps[0][0].odometry.T, SE2.from_xytheta(*ds.robots[0].odometry[0]))
     np.testing.assert_allclose(np.asarray(steps[0][0].odometry.sigma), [0.05, 0.01, np.radians(5)])
     T, S, M = sc.truth()
     assert T.shape == (2, 11, 3, 3) and S.shape == (2, 3, 3) and M.shape == (2, 2)
@@ -106,20 +101,20 @@ def test_short_run_in_process(real_path: Path) -> None:
 
     Measured: ATE 0.148 m (dead reckoning 0.097 m); at most 112 variables."""
     res = run_inproc(short(real_path))
-    assert res["final"]["T_WB"]["ate_m"] < 0.25
-    assert res["traffic"]["max_graph_vars"] <= 5 * 10 * 3 + 10
-    assert res["traffic"]["inter_robot_messages_delivered"] > 0
-    assert len(res["history"]) == 20
-    assert res["_estimates"][0].shape == (5, 21, 3, 3)
+    assert res.final["T_WB"]["ate_m"] < 0.25
+    assert res.traffic["max_graph_vars"] <= 5 * 10 * 3 + 10
+    assert res.traffic["inter_robot_messages_delivered"] > 0
+    assert len(res.history) == 20
+    assert res.estimates[0].shape == (5, 21, 3, 3)
 
 
 def test_no_calib_keeps_the_given_calibration(real_path: Path) -> None:
     cfg = short(real_path, calib=False, calib_noise=True, seed=2)
     res = run_inproc(cfg)
-    given = np.stack([s.sensor_calib for s in MrclamScenario(load(cfg), cfg).starts])
-    np.testing.assert_array_equal(res["_estimates"][1], given)
-    np.testing.assert_array_equal(res["_estimates"][2], np.zeros((5, 2)))
-    assert res["final"]["T_BS"] == res["initial"]["T_BS"]
+    given = np.stack([s.sensor_calib for s in MrclamScenario(load(cfg), cfg).priors])
+    np.testing.assert_array_equal(res.estimates[1], given)
+    np.testing.assert_array_equal(res.estimates[2], np.zeros((5, 2)))
+    assert res.final["T_BS"] == res.initial["T_BS"]
 
 
 @pytest.mark.parametrize("window_prior", ["messages", "joint"])
@@ -133,16 +128,16 @@ def test_zenoh_equals_in_process(real_path: Path, tmp_path: Path, window_prior: 
     start-up."""
     cfg = short(real_path, calib_noise=True, iters=6, window_prior=window_prior)
     ref = run_inproc(cfg)
-    res = run_zenoh(cfg, tmp_path)
+    res = run_mrclam(cfg, tmp_path)
     diff = 0.0
-    for a, b in zip(ref["_estimates"], res["_estimates"], strict=True):
+    for a, b in zip(ref.estimates, res.estimates, strict=True):
         assert a.shape == b.shape
         diff = max(diff, float(np.max(np.abs(a - b))))
     print(f"max difference {diff:.2g}")
     assert diff < 1e-9
-    assert res["left"] == [] and res["agent_exit_codes"] == [0] * 5
-    for var, m in ref["final"].items():
-        assert res["final"][var] == pytest.approx(m, abs=1e-9)
+    assert res.extra["left"] == [] and res.extra["agent_exit_codes"] == [0] * 5
+    for var, m in ref.final.items():
+        assert res.final[var] == pytest.approx(m, abs=1e-9)
     logs = sorted((tmp_path / "logs").glob("agent-*.jsonl"))
     assert len(logs) == 5
 
@@ -257,14 +252,14 @@ def test_map_with_a_lag_reports_each_pose_as_the_solve_after_k_plus_lag_had_it(
     lag = 4
     cfg = MrclamConfig(dataset=real_path, duration=16.0)
     full = run_map(cfg, every=1, lag=lag)
-    T, K = full["_estimates"][0], full["config"]["steps"]
-    assert full["config"]["map_lag"] == lag
-    plain = run_map(cfg, every=1)["_estimates"]
+    T, K = full.estimates[0], full.config["steps"]
+    assert full.config["map_lag"] == lag
+    plain = run_map(cfg, every=1).estimates
     np.testing.assert_array_equal(T[:, K - lag + 1 :], plain[0][:, K - lag + 1 :])
-    np.testing.assert_array_equal(full["_estimates"][1], plain[1])
+    np.testing.assert_array_equal(full.estimates[1], plain[1])
     stopped = run_map(MrclamConfig(dataset=real_path, duration=10.0), every=1)
-    k = stopped["config"]["steps"] - lag
-    np.testing.assert_allclose(T[:, k], stopped["_estimates"][0][:, k], atol=1e-12)
+    k = stopped.config["steps"] - lag
+    np.testing.assert_allclose(T[:, k], stopped.estimates[0][:, k], atol=1e-12)
     assert np.abs(T[:, k] - plain[0][:, k]).max() > 1e-6  # later data did move it
     with pytest.raises(ValueError, match="lag"):
         run_map(cfg, lag=0)
@@ -289,7 +284,7 @@ def test_cli_solver_map_writes_the_same_outputs(tmp_path: Path) -> None:
 
 # --------------------------------------------------------------------------- full data
 @pytest.fixture(scope="module")
-def full_noisy(real_path: Path) -> dict[str, dict]:
+def full_noisy(real_path: Path) -> dict[str, RunResult]:
     """Dataset 6 at the paper's settings with artificial calibration noise (seed 0),
     auto-calibration off and on (about 4 + 4 minutes on one core)."""
     ds = load(MrclamConfig(dataset=real_path))
@@ -300,16 +295,16 @@ def full_noisy(real_path: Path) -> dict[str, dict]:
 
 
 @pytest.mark.slow
-def test_full_dataset_runs(full_noisy: dict[str, dict]) -> None:
+def test_full_dataset_runs(full_noisy: dict[str, RunResult]) -> None:
     """Both runs localise (dead reckoning drifts to 2.7 m) and auto-calibration brings
     robots 1 and 2's extrinsics back near the identity.
 
     Measured (experiments/results/table2.md): ATE 0.2184 m (off), 0.2223 m (on); robots
     1 and 2 given 6.4 and 3.6 deg off, estimated -1.68 and +0.60 deg, within 0.08 m."""
     for res in full_noisy.values():
-        assert res["final"]["T_WB"]["ate_m"] < 0.3
-        assert res["final"]["T_WB"]["ate_m"] < 0.15 * res["initial"]["T_WB"]["ate_m"]
-    est = np.array(full_noisy["on"]["calibration"]["estimated_T_BS_xy_deg"])
+        assert res.final["T_WB"]["ate_m"] < 0.3
+        assert res.final["T_WB"]["ate_m"] < 0.15 * res.initial["T_WB"]["ate_m"]
+    est = np.array(full_noisy["on"].extra["calibration"]["estimated_T_BS_xy_deg"])
     assert np.all(np.abs(est[:2, 2]) < 2.0) and np.all(np.abs(est[:2, :2]) < 0.1)
 
 
@@ -322,19 +317,20 @@ def test_full_dataset_runs(full_noisy: dict[str, dict]) -> None:
     "the same lag); only the whole-run MAP lowers it, 0.2055 -> 0.2017 m (see "
     "experiments/results/table2.md); with the range-proportional sigma it holds (next tests)",
 )
-def test_full_dataset_autocalibration_lowers_the_ate(full_noisy: dict[str, dict]) -> None:
+def test_full_dataset_autocalibration_lowers_the_ate(full_noisy: dict[str, RunResult]) -> None:
     """The paper's Table II claim: with calibration noise, auto-calibration lowers the ATE
     and returns the extrinsics near the identity."""
     off, on = full_noisy["off"], full_noisy["on"]
-    assert on["final"]["T_WB"]["ate_m"] < off["final"]["T_WB"]["ate_m"]
-    got, given = on["calibration"]["estimated_offset"], on["calibration"]["given_offset"]
+    assert on.final["T_WB"]["ate_m"] < off.final["T_WB"]["ate_m"]
+    cal = on.extra["calibration"]
+    got, given = cal["estimated_offset"], cal["given_offset"]
     assert got["r_rmse_deg"] < 0.5 * given["r_rmse_deg"]
     assert got["t_rmse_m"] < given["t_rmse_m"]
 
 
 @pytest.mark.slow
 def test_full_dataset_window_calibration_is_the_maps(
-    real_path: Path, full_noisy: dict[str, dict]
+    real_path: Path, full_noisy: dict[str, RunResult]
 ) -> None:
     """At the paper's sigmas too, the window's joint prior leaves each sensor rotation
     where the centralised MAP of the whole run puts it (within a degree per robot; the
@@ -343,13 +339,13 @@ def test_full_dataset_window_calibration_is_the_maps(
     Measured (experiments/results/table2.md): largest difference 0.52 deg (robot 4, -8.85
     against -8.33 deg)."""
     m = run_map(MrclamConfig(dataset=real_path, calib_noise=True))
-    est = np.array(m["calibration"]["estimated_T_BS_xy_deg"])
-    got = np.array(full_noisy["on"]["calibration"]["estimated_T_BS_xy_deg"])
+    est = np.array(m.extra["calibration"]["estimated_T_BS_xy_deg"])
+    got = np.array(full_noisy["on"].extra["calibration"]["estimated_T_BS_xy_deg"])
     assert np.all(np.abs(got[:, 2] - est[:, 2]) < 1.0), (got[:, 2], est[:, 2])
 
 
 @pytest.fixture(scope="module")
-def full_noisy_range(real_path: Path) -> dict[str, dict]:
+def full_noisy_range(real_path: Path) -> dict[str, RunResult]:
     """As ``full_noisy`` with the range sigma max(0.08 m, 0.045 x range), the spread of
     dataset 6's range errors against its ground truth (about 3 + 3 minutes)."""
     ds = load(MrclamConfig(dataset=real_path))
@@ -361,7 +357,9 @@ def full_noisy_range(real_path: Path) -> dict[str, dict]:
 
 
 @pytest.mark.slow
-def test_full_dataset_autocalibration_with_range_sigma(full_noisy_range: dict[str, dict]) -> None:
+def test_full_dataset_autocalibration_with_range_sigma(
+    full_noisy_range: dict[str, RunResult],
+) -> None:
     """With the range-proportional sigma, auto-calibration lowers the ATE and cuts the
     extrinsics' rotation error to under a third; four of the five sensors come back within
     1.5 deg.
@@ -370,16 +368,17 @@ def test_full_dataset_autocalibration_with_range_sigma(full_noisy_range: dict[st
     rotation RMSE over robots 7.20 -> 2.18 deg; robots 1, 2, 3, 5 at -0.95, +1.32, +0.10,
     +0.47 deg, robot 4 at -4.57 deg (given +0.41)."""
     off, on = full_noisy_range["off"], full_noisy_range["on"]
-    assert on["final"]["T_WB"]["ate_m"] < 0.9 * off["final"]["T_WB"]["ate_m"]
-    got, given = on["calibration"]["estimated_offset"], on["calibration"]["given_offset"]
+    assert on.final["T_WB"]["ate_m"] < 0.9 * off.final["T_WB"]["ate_m"]
+    cal = on.extra["calibration"]
+    got, given = cal["estimated_offset"], cal["given_offset"]
     assert got["r_rmse_deg"] < 0.35 * given["r_rmse_deg"]
-    est = np.array(on["calibration"]["estimated_T_BS_xy_deg"])
+    est = np.array(on.extra["calibration"]["estimated_T_BS_xy_deg"])
     assert np.all(np.abs(est[[0, 1, 2, 4], 2]) < 1.5), est[:, 2]
 
 
 @pytest.mark.slow
 def test_full_dataset_gbp_beside_its_centralised_map(
-    real_path: Path, full_noisy_range: dict[str, dict]
+    real_path: Path, full_noisy_range: dict[str, RunResult]
 ) -> None:
     """Windowed GBP against the centralised MAP of the same factors (no window, nothing
     marginalised): reported at the window's lag, the MAP's ATE is GBP's (the window and the
@@ -396,12 +395,12 @@ def test_full_dataset_gbp_beside_its_centralised_map(
     m = run_map(cfg)
     lagged = run_map(cfg, every=5, lag=cfg.window)
     gbp = full_noisy_range["on"]
-    g_ate, l_ate = gbp["final"]["T_WB"]["ate_m"], lagged["final"]["T_WB"]["ate_m"]
-    assert {s["stop"] for s in m["map"]} == {"rel_tol"}
+    g_ate, l_ate = gbp.final["T_WB"]["ate_m"], lagged.final["T_WB"]["ate_m"]
+    assert {s["stop"] for s in m.extra["map"]} == {"rel_tol"}
     assert abs(g_ate - l_ate) < 0.03 * l_ate
-    assert m["final"]["T_WB"]["ate_m"] < min(g_ate, l_ate)
-    est = np.array(m["calibration"]["estimated_T_BS_xy_deg"])
-    got = np.array(gbp["calibration"]["estimated_T_BS_xy_deg"])
+    assert m.final["T_WB"]["ate_m"] < min(g_ate, l_ate)
+    est = np.array(m.extra["calibration"]["estimated_T_BS_xy_deg"])
+    got = np.array(gbp.extra["calibration"]["estimated_T_BS_xy_deg"])
     assert np.all(np.abs(got[:, 2] - est[:, 2]) < 1.0), (got[:, 2], est[:, 2])
     assert np.all(np.abs(est[[0, 1, 2, 4], 2]) < 1.6), est[:, 2]
     assert -5.0 < est[3, 2] < -3.0

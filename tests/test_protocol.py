@@ -1,4 +1,8 @@
-"""The wire contract: keys, schemas, codec round trips, and decode's robustness."""
+"""The wire contract: keys, schemas, codec round trips, and decode's robustness.
+
+Keys: built and parsed by :mod:`protocol.keys`; which message travels on which key is derived
+from each message class's declaration (``key``, ``key_robot``, ``key_sender``) and checked
+here against a table written out by hand (:data:`EXPECTED_KEYS`)."""
 
 from __future__ import annotations
 
@@ -17,14 +21,9 @@ import protocol
 from protocol import (
     MESSAGE_TYPES,
     PROTOCOL_VERSION,
-    Bye,
-    FaultReply,
-    FaultRequest,
     GbpBatch,
     GbpBlock,
-    Impairment,
     Iterate,
-    IterationStats,
     JoinReply,
     JoinRequest,
     KeyExprError,
@@ -33,6 +32,7 @@ from protocol import (
     Observation,
     Odometry,
     ParsedKey,
+    Prior,
     ProtocolError,
     Sense,
     StateReport,
@@ -48,6 +48,7 @@ from protocol import (
     parse,
 )
 from protocol.codec import EXT_NDARRAY, encode_gbp_batch, pack_array, unpack_array
+from protocol.messages import MessageBase
 
 # Any warning (e.g. numpy overflow while validating garbage) is a failure: receivers must
 # reject quietly, with a ProtocolError only.
@@ -72,8 +73,8 @@ def pose(rng: np.random.Generator, planar: bool = False) -> np.ndarray:
     return T
 
 
-def stats() -> IterationStats:
-    return IterationStats(
+def stats() -> protocol.IterationStats:
+    return protocol.IterationStats(
         energy=12.5,
         max_lambda=10.0,
         n_factors=7,
@@ -99,19 +100,25 @@ def block(rng: np.random.Generator, edges: list[int], d: int = 3, lie: bool = Fa
     )
 
 
-def join_reply(rng: np.random.Generator, planar: bool) -> JoinReply:
+def prior(rng: np.random.Generator, planar: bool) -> Prior:
     p, m = (3, 2) if planar else (6, 3)
-    return JoinReply(
-        run="run-1_a",
-        robot_id=3,
-        n_robots=8,
-        seed=2**64 - 1,
+    return Prior(
         start_pose=pose(rng, planar),
         start_sigma=np.full(p, 0.1),
         sensor_calib=pose(rng, planar),
         sensor_sigma=np.full(p, 0.05),
         marker_calib=rng.normal(size=m),
         marker_sigma=np.full(m, 0.01),
+    )
+
+
+def join_reply(rng: np.random.Generator, planar: bool) -> JoinReply:
+    return JoinReply(
+        run="run-1_a",
+        robot_id=3,
+        n_robots=8,
+        seed=2**64 - 1,
+        prior=prior(rng, planar),
         settings={
             "lambda0": 10.0,
             "cap": True,
@@ -122,14 +129,16 @@ def join_reply(rng: np.random.Generator, planar: bool) -> JoinReply:
     )
 
 
-def sense(rng: np.random.Generator, planar: bool) -> Sense:
+def sense(rng: np.random.Generator, planar: bool, model: str = "range-bearing") -> Sense:
     p, m = (3, 2) if planar else (6, 3)
+    m = 1 if model == "range-only" else m
     return Sense(
         robot=2,
         step=5,
         odometry=Odometry(T=pose(rng, planar), sigma=np.full(p, 0.01)),
         observations=[
-            Observation(target=t, z=rng.normal(size=m), sigma=np.full(m, 0.02)) for t in (0, 4, 7)
+            Observation(target=t, z=rng.normal(size=m), sigma=np.full(m, 0.02), model=model)
+            for t in (0, 4, 7)
         ],
         observed_by=[0, 7],
         landmarks=[
@@ -158,6 +167,8 @@ def sample_messages() -> list[Any]:
         sense(rng, planar=False),
         sense(rng, planar=True),
         Sense(robot=0, step=0),
+        sense(rng, planar=False, model="range-only"),
+        sense(rng, planar=True, model="range-only"),
         GbpBatch(sender=1, receiver=2, step=3, iteration=4),
         GbpBatch(
             sender=4,
@@ -196,14 +207,14 @@ def sample_messages() -> list[Any]:
             step=4,
             loss=0.1,
             impair=[
-                Impairment(robot=2, loss=0.5),
-                Impairment(robot=5, delay_ms=40.0, jitter_ms=10.0),
+                protocol.Impairment(robot=2, loss=0.5),
+                protocol.Impairment(robot=5, delay_ms=40.0, jitter_ms=10.0),
             ],
         ),
-        Bye(robot=6, reason="SIGTERM"),
-        FaultRequest(spec={"kill": 3, "at": 8}, requester="swarm fault"),
-        FaultReply(ok=True, step=8),
-        FaultReply(ok=False, message="robots: robot 9 does not exist"),
+        protocol.Bye(robot=6, reason="SIGTERM"),
+        protocol.FaultRequest(spec={"kill": 3, "at": 8}, requester="swarm fault"),
+        protocol.FaultReply(ok=True, step=8),
+        protocol.FaultReply(ok=False, message="robots: robot 9 does not exist"),
     ]
 
 
@@ -511,15 +522,6 @@ def test_planar_sense_with_landmarks_round_trips() -> None:
                 robot=1,
                 step=1,
                 odometry=Odometry(T=np.eye(4), sigma=np.ones(6)),
-                observations=[Observation(target=2, z=np.zeros(2), sigma=np.ones(2))],
-            ),
-            "planar",
-        ),
-        (
-            lambda: Sense(
-                robot=1,
-                step=1,
-                odometry=Odometry(T=np.eye(4), sigma=np.ones(6)),
                 landmarks=[_landmark(6)],
             ),
             "planar",
@@ -527,7 +529,8 @@ def test_planar_sense_with_landmarks_round_trips() -> None:
         (lambda: Sense(robot=1, step=1, landmarks=[_landmark(6), _landmark(6)]), "duplicate"),
         (lambda: _landmark(6, sigma=np.zeros(2)), "> 0"),
         (lambda: _landmark(6, xy=np.zeros(3)), "xy"),
-        (lambda: _landmark(6, z=np.zeros(3)), "z"),
+        (lambda: _landmark(6, z=np.zeros(3)), r"z \(3,\) and sigma \(2,\) differ"),
+        (lambda: _landmark(6, z=np.zeros(7), sigma=np.ones(7)), "z has 7 values"),
         (lambda: GbpBatch(sender=1, receiver=1, step=0, iteration=0), "both 1"),
         (
             lambda: GbpBatch(
@@ -558,19 +561,91 @@ def test_schemas_reject(build: Any, match: str) -> None:
         build()
 
 
-def test_join_reply_consistency() -> None:
+def test_join_reply_carries_the_prior() -> None:
     rng = np.random.default_rng(3)
     good = join_reply(rng, planar=True)
-    assert good.planar and not join_reply(rng, planar=False).planar
+    assert good.prior.planar and not join_reply(rng, planar=False).prior.planar
+    back = decode(encode(good))
+    assert_same(back.prior, good.prior)
     fields = dict(good)
-    with pytest.raises(ValidationError, match="mixes planar"):
-        JoinReply(**(fields | {"marker_calib": np.zeros(3), "marker_sigma": np.ones(3)}))
+    # the prior as a plain dict (e.g. from a JSON log line) validates into a Prior
+    assert JoinReply(**(fields | {"prior": dict(good.prior)})) == good
+    mixed = dict(good.prior) | {"marker_calib": np.zeros(3), "marker_sigma": np.ones(3)}
+    with pytest.raises(ValidationError, match="mixes planar") as info:
+        JoinReply(**(fields | {"prior": mixed}))
+    assert info.value.errors()[0]["loc"] == ("prior",)
+    with pytest.raises(ValidationError, match="prior"):
+        JoinReply(**{k: v for k, v in fields.items() if k != "prior"})
+    with pytest.raises(ValidationError, match="start_pose"):  # the old flat fields are gone
+        JoinReply(**(fields | {"start_pose": good.prior.start_pose}))
     with pytest.raises(ValidationError, match="n_robots"):
         JoinReply(**(fields | {"robot_id": 8}))
     with pytest.raises(ValidationError, match="run"):
         JoinReply(**(fields | {"run": "a/b"}))
     with pytest.raises(ValidationError, match="plain"):
         JoinReply(**(fields | {"settings": {"x": object()}}))
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"marker_calib": np.zeros(3), "marker_sigma": np.ones(3)}, "mixes planar"),
+        ({"start_pose": np.eye(4)}, "mixes planar"),
+        ({"start_sigma": np.ones(6)}, "mixes planar"),
+        ({"start_pose": np.diag([2.0, 1.0, 1.0])}, "start_pose"),
+        ({"sensor_calib": np.zeros((3, 3))}, "sensor_calib"),
+        ({"sensor_sigma": np.array([0.1, 0.0, 0.1])}, "sensor_sigma"),
+        ({"marker_sigma": np.array([0.1, -1.0])}, "marker_sigma"),
+        ({"marker_calib": np.array([0.0, np.inf])}, "marker_calib"),
+        ({"marker_calib": np.zeros(4)}, "marker_calib"),
+        ({"window": 3}, "window"),
+    ],
+)
+def test_prior_rejects(change: dict[str, Any], match: str) -> None:
+    fields = dict(prior(np.random.default_rng(4), planar=True))
+    with pytest.raises(ValidationError, match=match):
+        Prior(**(fields | change))
+
+
+@pytest.mark.parametrize("n", range(1, 7))
+def test_measurements_of_one_to_six_values_round_trip(n: int) -> None:
+    rng = np.random.default_rng(n)
+    obs = Observation(target=1, z=rng.normal(size=n), sigma=np.full(n, 0.1), model="any-model")
+    lm = _landmark(2, z=rng.normal(size=n), sigma=np.full(n, 0.2), model="range-only")
+    msg = Sense(robot=0, step=1, observations=[obs], landmarks=[lm])
+    back = decode(encode(msg))
+    assert_same(back, msg)
+    assert back.observations[0].model == "any-model" and back.landmarks[0].model == "range-only"
+
+
+@pytest.mark.parametrize("n", [0, 7])
+@pytest.mark.parametrize("cls", [Observation, LandmarkObservation])
+def test_measurements_of_other_lengths_are_refused(cls: Any, n: int) -> None:
+    kw = {"target": 1} if cls is Observation else {"landmark": 1, "xy": np.zeros(2)}
+    with pytest.raises(ValidationError, match=f"z has {n} values \\(1 to 6\\)"):
+        cls(z=np.zeros(n), sigma=np.ones(n), **kw)
+
+
+def test_observation_model_defaults_to_range_bearing() -> None:
+    assert Observation(target=1, z=np.zeros(3), sigma=np.ones(3)).model == "range-bearing"
+    assert _landmark(1).model == "range-bearing"
+
+
+@pytest.mark.parametrize(
+    "name", ["", "Range", "range_only", "range only", "-range", "range-", "range--only", "3d", 3]
+)
+def test_bad_model_names_are_refused_naming_the_field(name: Any) -> None:
+    for cls, kw in ((Observation, {"target": 1}), (LandmarkObservation, {"landmark": 1})):
+        kw |= {"xy": np.zeros(2)} if cls is LandmarkObservation else {}
+        with pytest.raises(ValidationError) as info:
+            cls(z=np.zeros(1), sigma=np.ones(1), model=name, **kw)
+        assert [e["loc"] for e in info.value.errors()] == [("model",)]
+    # on the wire: a ProtocolError naming the field's path
+    good = Sense(robot=0, step=1, observations=[Observation(target=1, z=[1.0], sigma=[1.0])])
+    wire = raw(encode(good))
+    wire[5][0][3] = name
+    with pytest.raises(ProtocolError, match=r"^sense\.observations\.0\.model: "):
+        decode(msgpack.packb(wire))
 
 
 def test_protocol_error_names_field_and_value() -> None:
@@ -591,6 +666,77 @@ def test_protocol_error_names_field_and_value() -> None:
 # ----------------------------------------------------------------------------- routing
 
 
+#: The key of each message kind (run "run-1_a"), written out: what the declarations
+#: (``key``, ``key_robot``, ``key_sender``) must derive; ``{field}`` is that field of the
+#: message.
+EXPECTED_KEYS = {
+    "join_request": "swarm/run-1_a/ctl/join",
+    "join_reply": "swarm/run-1_a/ctl/join",
+    "fault_request": "swarm/run-1_a/ctl/fault",
+    "fault_reply": "swarm/run-1_a/ctl/fault",
+    "step": "swarm/run-1_a/ctl/step",
+    "iterate": "swarm/run-1_a/ctl/iterate",
+    "stop": "swarm/run-1_a/ctl/stop",
+    "links": "swarm/run-1_a/ctl/links",
+    "sense": "swarm/run-1_a/robot/{robot}/sense",
+    "gbp": "swarm/run-1_a/robot/{receiver}/gbp/{sender}",
+    "state": "swarm/run-1_a/robot/{robot}/state",
+    "bye": "swarm/run-1_a/robot/{robot}/state",
+}
+
+
+def _subclasses(cls: type) -> set[type]:
+    return {c for s in cls.__subclasses__() for c in {s} | _subclasses(s)}
+
+
+def test_message_types_list_every_message_class() -> None:
+    classes = _subclasses(MessageBase)
+    assert set(MESSAGE_TYPES.values()) == classes
+    assert all(MESSAGE_TYPES[c.model_fields["kind"].default] is c for c in classes)
+    assert set(MESSAGE_TYPES) == set(EXPECTED_KEYS)
+    for c in classes:  # each is exported and declares a key kind
+        assert getattr(protocol, c.__name__) is c and c.__name__ in protocol.__all__
+        assert c.key in ("join", "fault", "ctl", "sense", "gbp", "state")
+        for field in (c.key_robot, c.key_sender):
+            assert field is None or field in c.model_fields
+
+
+@pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: m.kind)
+def test_key_for_and_check_key_follow_the_declarations(msg: Any) -> None:
+    run = "run-1_a"
+    key = key_for(run, msg)
+    assert key == EXPECTED_KEYS[msg.kind].format(**dict(msg))
+    cls = type(msg)
+    pk = parse(key)
+    assert pk.kind == cls.key and pk.run == run
+    assert pk.topic == (msg.kind if cls.key == "ctl" else None)
+    assert pk.robot == (getattr(msg, cls.key_robot) if cls.key_robot else None)
+    if cls.key == "gbp":
+        assert pk.sender == getattr(msg, cls.key_sender)
+    check_key(msg, key)
+    check_key(msg, pk)
+    # every other kind of key is refused, and so is another robot's or sender's
+    others = [
+        keys.join_key(run),
+        keys.fault_key(run),
+        *(keys.ctl_key(run, k) for k in protocol.CTL_KINDS),
+        keys.sense_key(run, 0),
+        keys.gbp_key(run, 1, 0),
+        keys.state_key(run, 0),
+        keys.alive_key(run, 0),
+    ]
+    if cls.key_robot:
+        rid = getattr(msg, cls.key_robot)
+        sender = getattr(msg, cls.key_sender) if cls.key_sender else None
+        others += [keys.build(cls.key, run, robot=rid + 1, sender=sender)]
+        if cls.key == "gbp":
+            others += [keys.build(cls.key, run, robot=rid, sender=sender + 100)]
+    for wrong in others:
+        if wrong != key:
+            with pytest.raises(ProtocolError):
+                check_key(msg, wrong)
+
+
 def test_check_sender_and_key() -> None:
     rng = np.random.default_rng(5)
     batch = GbpBatch(sender=4, receiver=2, step=0, iteration=0, blocks=[block(rng, [3])])
@@ -601,10 +747,12 @@ def test_check_sender_and_key() -> None:
     check_sender(report, 1)
     with pytest.raises(ProtocolError, match="robot"):
         check_sender(report, 2)
+    check_sender(protocol.Bye(robot=3, reason="x"), 3)
+    with pytest.raises(ProtocolError, match=r"bye\.robot: claims 3"):
+        check_sender(protocol.Bye(robot=3, reason="x"), 2)
     check_sender(Step(step=1), 99)
+    check_sender(Sense(robot=1, step=0), 99)  # the coordinator's: no sender field
 
-    for msg in sample_messages():
-        check_key(msg, key_for("run-1_a", msg))
     check_key(batch, keys.gbp_key("r", 2, 4))
     for wrong in (keys.gbp_key("r", 2, 5), keys.gbp_key("r", 3, 4), keys.state_key("r", 4)):
         with pytest.raises(ProtocolError):

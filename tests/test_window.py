@@ -1,5 +1,5 @@
-"""Sliding-window GBP: :meth:`FactorGraph.marginalise` on linear-Gaussian graphs (exact on a
-tree), on a manifold (staying beliefs unchanged), and bounded graph size."""
+"""Sliding-window GBP: :func:`agent.window.messages.marginalise` on linear-Gaussian graphs
+(exact on a tree), on a manifold (staying beliefs unchanged), and bounded graph size."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from agent.gbp import keys as K
-from agent.gbp.graph import WINDOW_PRIOR, FactorGraph, window_prior_key
+from agent.gbp.graph import FactorGraph
 from agent.gbp.settings import GBPSettings
-from agent.gbp.spaces import R2, SE2, Space
-from agent.lie import se2
+from agent.lie import R2, SE2, LieGroup
+from agent.window.messages import WINDOW_PRIOR, marginalise, window_prior_key
 from tests.test_gbp import EXACT, PRIOR, REL, _spd
 
 
@@ -20,7 +20,7 @@ class GrowingChain:
     """A chain x_0 - x_1 - ... with a leaf y_t hanging off every x_t (a tree), grown one
     timestep at a time; also solved densely over every variable added so far."""
 
-    def __init__(self, sp: Space, seed: int, leaves: bool = True) -> None:
+    def __init__(self, sp: LieGroup, seed: int, leaves: bool = True) -> None:
         self.sp, self.d = sp, sp.dim
         self.rng = np.random.default_rng(seed)
         self.leaves = leaves
@@ -45,7 +45,7 @@ class GrowingChain:
     def _prior(self, g, a, aux, sigma) -> None:
         z = self.x_true[a] + self.rng.normal(size=self.d) * sigma
         L = _spd(self.rng, self.d, 1.0 / sigma**2)
-        g.add_factor(PRIOR[self.sp.name], K.factor_key(K.F_PRIOR_MARKER, 0, aux, 0), [a], L, z=z)
+        g.add_factor(PRIOR[self.sp.name], K.factor_key(K.F_PRIOR_MARKER, 0, aux, 0), [a], L, Z=z)
         self.factors.append(([a], z, L))
 
     def add_step(self, g: FactorGraph, t: int) -> None:
@@ -94,7 +94,9 @@ class GrowingChain:
         return {k: mu[p] for k, p in pos.items()}, prec
 
 
-def converge(g: FactorGraph, sp: Space, keys: list[int], step: int, max_iters: int = 200) -> None:
+def converge(
+    g: FactorGraph, sp: LieGroup, keys: list[int], step: int, max_iters: int = 200
+) -> None:
     prev = None
     for k in range(max_iters):
         g.iterate(step, k)
@@ -105,7 +107,7 @@ def converge(g: FactorGraph, sp: Space, keys: list[int], step: int, max_iters: i
     raise AssertionError("did not converge")
 
 
-def belief_lam(g: FactorGraph, sp: Space, key: int) -> np.ndarray:
+def belief_lam(g: FactorGraph, sp: LieGroup, key: int) -> np.ndarray:
     vs = g.vars[sp.name]
     return vs.t["b_lam"][vs.index[key]]
 
@@ -127,7 +129,7 @@ def test_window_on_a_tree_is_exact(window: int) -> None:
         prob.add_step(g, t)
         if t >= window:
             old = t - window
-            st = g.marginalise([prob.x(old), prob.y(old)])
+            st = marginalise(g, [prob.x(old), prob.y(old)])
             assert st.vars_removed == 2
         in_window = [
             v for s in range(max(0, t - window + 1), t + 1) for v in (prob.x(s), prob.y(s))
@@ -162,7 +164,7 @@ def test_marginalising_a_converged_graph_keeps_the_rest_exact() -> None:
     converge(g, sp, every, 0)
     mu, prec = prob.dense()
     gone = [v for s in range(5) for v in (prob.x(s), prob.y(s))]
-    g.marginalise(gone)
+    marginalise(g, gone)
     rest = [v for v in every if v not in gone]
     for k in range(30):
         g.iterate(1, k)
@@ -181,43 +183,44 @@ def test_marginalise_does_not_move_staying_beliefs_on_a_manifold() -> None:
     Repeated marginalisation merges into one prior per variable.
 
     Measured: max difference 1e-16 in the new points."""
-    from agent.factors import ODOMETRY_2D, POSE_PRIOR_2D, SENSOR_CALIB_2D
+    from agent.factors import for_group
 
+    F = for_group(SE2)
     s = GBPSettings(seed=3, dropout_internal=0.3, dropout_external=0.3)
     rng = np.random.default_rng(0)
     g = FactorGraph(s)
     kb = K.var_key(K.V_T_BS, 0)
-    g.add_variable(SE2, kb, se2.exp(0.1 * rng.normal(size=3)))
+    g.add_variable(SE2, kb, SE2.exp(0.1 * rng.normal(size=3)))
     L3 = np.diag([100.0, 100.0, 400.0])
-    g.add_factor(POSE_PRIOR_2D, K.factor_key(K.F_PRIOR_SENSOR, 0), [kb], L3, Z=se2.identity())
-    T = se2.identity()
+    g.add_factor(F.pose_prior, K.factor_key(K.F_PRIOR_SENSOR, 0), [kb], L3, Z=SE2.identity())
+    T = SE2.identity()
     for t in range(10):
         kx, kw = K.var_key(K.V_T_WB, 0, t), K.var_key(K.V_T_WS, 0, t)
         g.add_variable(SE2, kx, T)
-        g.add_variable(SE2, kw, T @ se2.exp(0.05 * rng.normal(size=3)))
+        g.add_variable(SE2, kw, T @ SE2.exp(0.05 * rng.normal(size=3)))
         if t == 0:
-            g.add_factor(POSE_PRIOR_2D, K.factor_key(K.F_PRIOR_POSE, 0), [kx], L3, Z=T)
+            g.add_factor(F.pose_prior, K.factor_key(K.F_PRIOR_POSE, 0), [kx], L3, Z=T)
         else:
-            Z = se2.exp(np.array([0.5, 0.1, 0.2]))
+            Z = SE2.exp(np.array([0.5, 0.1, 0.2]))
             g.add_factor(
-                ODOMETRY_2D,
+                F.odometry,
                 K.factor_key(K.F_ODOMETRY, 0, t),
                 [K.var_key(K.V_T_WB, 0, t - 1), kx],
                 L3,
-                Z=Z @ se2.exp(0.02 * rng.normal(size=3)),
+                Z=Z @ SE2.exp(0.02 * rng.normal(size=3)),
             )
         g.add_factor(
-            SENSOR_CALIB_2D, K.factor_key(K.F_SENSOR_CALIB, 0, t), [kw, kx, kb], 1e4 * np.eye(3)
+            F.sensor_calib, K.factor_key(K.F_SENSOR_CALIB, 0, t), [kw, kx, kb], 1e4 * np.eye(3)
         )
-        g.add_factor(POSE_PRIOR_2D, K.factor_key(K.F_PRIOR_POSE, 0, t, 1), [kw], L3, Z=T)
-        T = T @ se2.exp(np.array([0.5, 0.1, 0.2]))
+        g.add_factor(F.pose_prior, K.factor_key(K.F_PRIOR_POSE, 0, t, 1), [kw], L3, Z=T)
+        T = T @ SE2.exp(np.array([0.5, 0.1, 0.2]))
     for k in range(8):
         g.iterate(0, k)
     worst = 0.0
     for step in range(1, 4):
         old = step - 1
         full = copy.deepcopy(g, {id(b.ftype): b.ftype for b in g.blocks.values()})
-        st = g.marginalise([K.var_key(K.V_T_WB, 0, old), K.var_key(K.V_T_WS, 0, old)])
+        st = marginalise(g, [K.var_key(K.V_T_WB, 0, old), K.var_key(K.V_T_WS, 0, old)])
         assert st.vars_removed == 2
         # one new prior on T_WB[old + 1]; the extrinsic's prior is new once, then merged
         assert (st.priors_new, st.priors_merged) == ((2, 0) if step == 1 else (1, 1))
@@ -243,8 +246,8 @@ def test_marginalise_nothing_and_unknown_keys() -> None:
     for t in range(3):
         prob.add_step(g, t)
     before = g.size()
-    assert g.marginalise([]).vars_removed == 0
-    assert g.marginalise([K.var_key(K.V_T_WB, 7, 0)]).vars_removed == 0
+    assert marginalise(g, []).vars_removed == 0
+    assert marginalise(g, [K.var_key(K.V_T_WB, 7, 0)]).vars_removed == 0
     assert g.size() == before
 
 
@@ -252,7 +255,7 @@ class LoopyChain(GrowingChain):
     """:class:`GrowingChain` with one long-lived variable ``c`` (an extrinsic's stand-in)
     tied to every ``x_t``: the loops a robot's calibration makes through its trajectory."""
 
-    def __init__(self, sp: Space, seed: int) -> None:
+    def __init__(self, sp: LieGroup, seed: int) -> None:
         super().__init__(sp, seed)
         self.x_true[self.c] = self.rng.normal(size=self.d)
         self.c_added = False
@@ -275,7 +278,7 @@ def window_errors(prior: str, window: int = 4, steps: int = 14) -> tuple[float, 
     added, with ``prior`` = ``messages`` (constant messages) or ``joint`` (local
     marginal)."""
     from agent.factors.marginal_prior import marginal_prior_key
-    from agent.gbp.local_marginal import add_marginal_prior, local_marginal
+    from agent.window.joint import add_marginal_prior, local_marginal
 
     sp = R2
     prob = LoopyChain(sp, seed=2)
@@ -288,10 +291,10 @@ def window_errors(prior: str, window: int = 4, steps: int = 14) -> tuple[float, 
             leaving = [prob.x(old), prob.y(old)]
             if prior == "joint":
                 m = local_marginal(g, 0, leaving)
-                g.marginalise(leaving, keep_messages=False)
+                marginalise(g, leaving, keep_messages=False)
                 add_marginal_prior(g, marginal_prior_key(0, old + 1), m)
             else:
-                g.marginalise(leaving)
+                marginalise(g, leaving)
         in_window = [prob.c] + [
             v for s in range(max(0, t - window + 1), t + 1) for v in (prob.x(s), prob.y(s))
         ]

@@ -66,4 +66,13 @@ def for_group(group: LieGroup) -> Factors:
     )
 
 
-__all__ = ["Between", "FactorType", "Factors", "MarkerCalib", "Observes", "Prior", "SensorCalib", "for_group"]
+__all__ = [
+    "Between",
+    "FactorType",
+    "Factors",
+    "MarkerCalib",
+    "Observes",
+    "Prior",
+    "SensorCalib",
+    "for_group",
+]

@@ -15,11 +15,8 @@ from agent.lie import LieGroup
 
 class Between(FactorType):
     def __init__(self, group: LieGroup, kind: int, name: str) -> None:
-        self.slots = (group, group)
-        self.res_dim = group.dim
-        self.kind = kind
-        self.name = f"{name}_{group.name}"
-        self.consts = {"Z": group.point_shape}
+        slots = (group, group)
+        super().__init__(f"{name}_{group.name}", kind, slots, group.dim, {"Z": group.point_shape})
 
     def linearise(self, X, c):
         g = self.slots[0]

@@ -22,11 +22,13 @@ from agent.lie import LieGroup
 class SensorCalib(FactorType):
     def __init__(self, group: LieGroup, kind: int, fixed: bool = False) -> None:
         self.fixed = fixed
-        self.slots = (group, group) if fixed else (group, group, group)
-        self.res_dim = group.dim
-        self.kind = kind
-        self.name = f"sensor_calib{'_fixed' if fixed else ''}_{group.name}"
-        self.consts = {"T_BS": group.point_shape} if fixed else {}
+        super().__init__(
+            f"sensor_calib{'_fixed' if fixed else ''}_{group.name}",
+            kind,
+            (group, group) if fixed else (group, group, group),
+            group.dim,
+            {"T_BS": group.point_shape} if fixed else {},
+        )
 
     def linearise(self, X, c):
         g = self.slots[0]
@@ -45,13 +47,14 @@ class MarkerCalib(FactorType):
     def __init__(self, group: LieGroup, kind: int, fixed: bool = False) -> None:
         point = group.acts_on
         assert point is not None, f"{group.name} does not act on points"
-        self.fixed = fixed
-        self.group = group
-        self.slots = (point, group) if fixed else (point, group, point)
-        self.res_dim = point.dim
-        self.kind = kind
-        self.name = f"marker_calib{'_fixed' if fixed else ''}_{group.name}"
-        self.consts = {"t_BM": point.point_shape} if fixed else {}
+        self.fixed, self.group = fixed, group
+        super().__init__(
+            f"marker_calib{'_fixed' if fixed else ''}_{group.name}",
+            kind,
+            (point, group) if fixed else (point, group, point),
+            point.dim,
+            {"t_BM": point.point_shape} if fixed else {},
+        )
 
     def linearise(self, X, c):
         t_WM, T_WB = X[0], X[1]

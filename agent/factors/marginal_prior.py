@@ -15,7 +15,7 @@ hence ``J = R diag(Jr^-1(delta_1), ..., Jr^-1(delta_k))``. The information itsel
 the one linearised at ``Z`` (as in any fixed-lag smoother); the factor relinearises only
 the manifold's local coordinates, like GTSAM's ``LinearContainerFactor``.
 
-Unlike the per-variable constant messages of :class:`agent.gbp.graph.ConstantMessage`,
+Unlike the per-variable constant messages of :class:`agent.window.messages.ConstantMessage`,
 it keeps the correlations between the blanket's variables: between a robot's heading and
 its sensor's rotation, which the readings constrain only jointly.
 """
@@ -36,15 +36,11 @@ variable's kind, 0-4, so the two never collide)."""
 class MarginalPrior(FactorType):
     """A Gaussian over the slots' variables, in the tangents at the points ``Z0, Z1, ...``."""
 
-    kind = keys.F_WINDOW_PRIOR
-
     def __init__(self, slots: tuple[LieGroup, ...]) -> None:
-        self.slots = tuple(slots)
-        self.res_dim = sum(s.dim for s in self.slots)
-        self.name = "marginal_prior_" + "_".join(s.name for s in self.slots)
-        m = self.res_dim
-        self.consts = {f"Z{k}": s.point_shape for k, s in enumerate(self.slots)}
-        self.consts.update(R=(m, m), mu=(m,))
+        m = sum(s.dim for s in slots)
+        consts = {f"Z{k}": s.point_shape for k, s in enumerate(slots)} | {"R": (m, m), "mu": (m,)}
+        name = "marginal_prior_" + "_".join(s.name for s in slots)
+        super().__init__(name, keys.F_WINDOW_PRIOR, tuple(slots), m, consts)
 
     def linearise(self, X, c):
         deltas, blocks = [], []

@@ -24,15 +24,15 @@ class Observes(FactorType):
     ) -> None:
         point = group.acts_on
         assert point is not None, f"{group.name} does not act on points"
-        self.model = model
-        self.group = group
-        self.landmark = landmark
-        self.slots = (group,) if landmark else (group, point)
-        self.res_dim = model.dim(point.dim)
-        self.kind = kind
-        self.name = f"{'landmark_' if landmark else ''}{model.name}_{group.name}"
-        m = self.res_dim
-        self.consts = {"z": (m,), "m": point.point_shape} if landmark else {"z": (m,)}
+        self.model, self.group, self.landmark = model, group, landmark
+        m = model.dim(point.dim)
+        super().__init__(
+            f"{'landmark_' if landmark else ''}{model.name}_{group.name}",
+            kind,
+            (group,) if landmark else (group, point),
+            m,
+            {"z": (m,), "m": point.point_shape} if landmark else {"z": (m,)},
+        )
 
     def linearise(self, X, c):
         m = c["m"] if self.landmark else X[1]

@@ -9,11 +9,9 @@ from agent.lie import LieGroup
 
 class Prior(FactorType):
     def __init__(self, group: LieGroup, kind: int, name: str) -> None:
-        self.slots = (group,)
-        self.res_dim = group.dim
-        self.kind = kind
-        self.name = f"{name}_{group.name}"
-        self.consts = {"Z": group.point_shape}
+        super().__init__(
+            f"{name}_{group.name}", kind, (group,), group.dim, {"Z": group.point_shape}
+        )
 
     def linearise(self, X, c):
         g = self.slots[0]

@@ -27,6 +27,20 @@ class FactorType(ABC):
     constant: bool = False  # its message is fixed: the engine never linearises it
     consts: dict[str, tuple[int, ...]] = {}  # name -> per-instance shape
 
+    def __init__(
+        self,
+        name: str,
+        kind: int,
+        slots: tuple[LieGroup, ...],
+        res_dim: int,
+        consts: dict[str, tuple[int, ...]] | None = None,
+    ) -> None:
+        self.name, self.kind, self.slots, self.res_dim = name, kind, tuple(slots), res_dim
+        self.consts = dict(consts or {})
+
+    def __repr__(self) -> str:
+        return self.name
+
     @property
     def dim(self) -> int:
         return sum(s.dim for s in self.slots)

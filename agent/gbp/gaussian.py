@@ -39,6 +39,8 @@ __all__ = [
 USE_KERNELS = True
 
 
+Array = np.ndarray
+Blocks = list[np.ndarray] | tuple[np.ndarray, ...]  # per-slot incoming messages
 #: The compiled transport of each matrix group.
 _TRANSPORT = {"SE3": KT.transport_se3_kernel, "SE2": KT.transport_se2_kernel}
 _F64 = np.dtype(np.float64)
@@ -131,15 +133,9 @@ def marginal_numpy(
 
 
 def factor_joint_numpy(
-    J: np.ndarray,
-    L: np.ndarray,
-    Lr: np.ndarray,
-    w: np.ndarray,
-    lam: np.ndarray,
-    in_lam: list[np.ndarray] | tuple[np.ndarray, ...] = (),
-    in_eta: list[np.ndarray] | tuple[np.ndarray, ...] = (),
-    offs: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+    J: Array, L: Array, Lr: Array, w: Array, lam: Array, in_lam: Blocks = (), in_eta: Blocks = (),
+    offs: Array | None = None,
+) -> tuple[Array, Array]:  # fmt: skip
     """A factor's joint information at its linearisation point (as the engine forms it):
     ``w J^T L J + lam I`` and ``-w J^T L r`` (``Lr = L r``), J (n, m, D), plus each slot's
     incoming message ``in_lam[s]``/``in_eta[s]`` on its block ``offs[s]:offs[s+1]``."""
@@ -155,12 +151,8 @@ def factor_joint_numpy(
 
 
 def factor_messages_numpy(
-    lam_j: np.ndarray,
-    eta_j: np.ndarray,
-    in_lam: list[np.ndarray] | tuple[np.ndarray, ...],
-    in_eta: list[np.ndarray] | tuple[np.ndarray, ...],
-    offs: np.ndarray,
-) -> list[tuple[np.ndarray, np.ndarray]]:
+    lam_j: Array, eta_j: Array, in_lam: Blocks, in_eta: Blocks, offs: Array
+) -> list[tuple[Array, Array]]:
     """All factor-to-variable messages ``(eta, lam)`` of a k-slot factor, slot order.
 
     ``lam_j``/``eta_j``: the joint, every slot's incoming message included. For slot s:
@@ -332,13 +324,8 @@ def marginal(
 
 
 def energy_regulariser_numpy(
-    L: np.ndarray,
-    r: np.ndarray,
-    prev: np.ndarray,
-    lam: np.ndarray,
-    s: GBPSettings,
-    robust: bool,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    L: Array, r: Array, prev: Array, lam: Array, s: GBPSettings, robust: bool
+) -> tuple[Array, Array, Array, Array]:
     """Per factor: ``L r``, the energy ``E = r^T L r``, the new regulariser of eq. 11
     (``lam * lambda_up`` if E rose by more than ``lambda_eps`` since ``prev``, else
     ``lam / lambda_down``; unchanged where ``prev`` is nan; capped at ``lambda_max``) and the
@@ -357,13 +344,8 @@ def energy_regulariser_numpy(
 
 
 def energy_regulariser(
-    L: np.ndarray,
-    r: np.ndarray,
-    prev: np.ndarray,
-    lam: np.ndarray,
-    s: GBPSettings,
-    robust: bool,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    L: Array, r: Array, prev: Array, lam: Array, s: GBPSettings, robust: bool
+) -> tuple[Array, Array, Array, Array]:
     """See :func:`energy_regulariser_numpy` (one kernel call instead of a dozen numpy ones)."""
     if not USE_KERNELS:
         return energy_regulariser_numpy(L, r, prev, lam, s, robust)
@@ -391,15 +373,9 @@ def energy_regulariser(
 
 
 def factor_joint(
-    J: np.ndarray,
-    L: np.ndarray,
-    Lr: np.ndarray,
-    w: np.ndarray,
-    lam: np.ndarray,
-    in_lam: list[np.ndarray] | tuple[np.ndarray, ...] = (),
-    in_eta: list[np.ndarray] | tuple[np.ndarray, ...] = (),
-    offs: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+    J: Array, L: Array, Lr: Array, w: Array, lam: Array, in_lam: Blocks = (), in_eta: Blocks = (),
+    offs: Array | None = None,
+) -> tuple[Array, Array]:  # fmt: skip
     """``w J^T L J + lam I`` and ``-w J^T L r`` plus incoming messages (n, ...) batches;
     see :func:`factor_joint_numpy`."""
     if not USE_KERNELS:
@@ -429,12 +405,8 @@ def factor_joint(
 
 
 def factor_messages(
-    lam_j: np.ndarray,
-    eta_j: np.ndarray,
-    in_lam: list[np.ndarray] | tuple[np.ndarray, ...],
-    in_eta: list[np.ndarray] | tuple[np.ndarray, ...],
-    offs: np.ndarray,
-) -> list[tuple[np.ndarray, np.ndarray]]:
+    lam_j: Array, eta_j: Array, in_lam: Blocks, in_eta: Blocks, offs: Array
+) -> list[tuple[Array, Array]]:
     """All k outgoing messages of a k-slot factor in one pass; see
     :func:`factor_messages_numpy` (same semantics, including one-slot factors)."""
     k = len(offs) - 1

@@ -136,6 +136,9 @@ class FactorBlock:
 
 @dataclass
 class IterStats:
+    """One iteration of one graph: the summed energy of its active factors, the largest
+    regulariser, how many factors it holds and how many were linearised."""
+
     energy: float = 0.0
     max_lambda: float = 0.0
     n_factors: int = 0

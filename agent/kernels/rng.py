@@ -73,6 +73,8 @@ def uniform(*parts) -> np.ndarray:
     out = np.empty(n)
     uniform_kernel(rows, scal, which, out)
     return out.reshape(shape)
+
+
 _EDGE_WHICH = np.array([-1, 0, -1, -1, -1], np.int64)
 
 

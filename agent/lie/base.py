@@ -24,6 +24,8 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from agent.kernels import lie as K
+
 Jacobians = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
@@ -37,6 +39,16 @@ def batched(*arrays: np.ndarray) -> bool:
         )
         and len({len(a) for a in arrays}) == 1
     )
+
+
+def homogeneous(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``[[R, t], [0, 1]]`` from rotations (..., d, d) and translations (..., d)."""
+    d = R.shape[-1]
+    T = np.zeros(R.shape[:-2] + (d + 1, d + 1))
+    T[..., :d, :d] = R
+    T[..., :d, d] = t
+    T[..., d, d] = 1.0
+    return T
 
 
 def eye(d: int, batch: tuple[int, ...]) -> np.ndarray:
@@ -57,6 +69,8 @@ class LieGroup(ABC):
     euclidean: bool = False
     #: The group R^n whose points :meth:`act` moves (SE(3): R^3), if any.
     acts_on: LieGroup | None = None
+    #: Whether :mod:`agent.kernels.lie` has this group's plus, minus and Jr^-1.
+    compiled: bool = False
 
     def __repr__(self) -> str:
         return self.name
@@ -90,6 +104,12 @@ class LieGroup(ABC):
 
     def jr_inv(self, xi: np.ndarray) -> np.ndarray:
         """Inverse right Jacobian."""
+        xi = np.asarray(xi, dtype=np.float64)
+        if self.compiled and batched(xi) and xi.ndim == 2:
+            return K.jr_inv(self.dim, xi)
+        return self._jr_inv(xi)
+
+    def _jr_inv(self, xi: np.ndarray) -> np.ndarray:
         return np.linalg.inv(self.jr(xi))
 
     def jl(self, xi: np.ndarray) -> np.ndarray:
@@ -102,10 +122,14 @@ class LieGroup(ABC):
 
     def plus(self, X: np.ndarray, d: np.ndarray) -> np.ndarray:
         """Right plus ``X Exp(d)``."""
+        if self.compiled and batched(X, d) and X.ndim == 3 and d.ndim == 2:
+            return K.plus(X, d)
         return X @ self.exp(d)
 
     def minus(self, Y: np.ndarray, X: np.ndarray) -> np.ndarray:
         """Right minus ``Log(X^-1 Y)``: the tangent at X that reaches Y."""
+        if self.compiled and batched(Y, X) and Y.ndim == 3 and X.ndim == 3:
+            return K.minus(self.dim, Y, X)
         return self.log(self.inverse(X) @ Y)
 
     def minus_j(self, Y: np.ndarray, X: np.ndarray) -> Jacobians:

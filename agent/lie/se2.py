@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.kernels import lie as K
-from agent.lie.base import Jacobians, LieGroup, batched
+from agent.lie.base import Jacobians, LieGroup, homogeneous
 from agent.lie.rn import R2
 from agent.lie.so2 import angle, rotation
 
@@ -14,12 +13,7 @@ _SMALL = 1e-5
 _MID = 1e-2  # below it (t - sin t)/t^2 uses its series (its closed form loses ~1e-16/t)
 
 
-def _make(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.zeros(R.shape[:-2] + (3, 3))
-    T[..., :2, :2] = R
-    T[..., :2, 2] = t
-    T[..., 2, 2] = 1.0
-    return T
+_make = homogeneous
 
 
 def _ab(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -42,6 +36,7 @@ class _SE2(LieGroup):
     dim = 3
     point_shape = (3, 3)
     acts_on = R2
+    compiled = True
     SMALL = _SMALL
     MID = _MID
 
@@ -72,16 +67,6 @@ class _SE2(LieGroup):
         Rt = np.swapaxes(T[..., :2, :2], -1, -2)
         return _make(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :2, 2]))
 
-    def plus(self, X: np.ndarray, d: np.ndarray) -> np.ndarray:
-        if batched(X, d) and X.ndim == 3 and d.ndim == 2:
-            return K.plus(X, d)
-        return X @ self.exp(d)
-
-    def minus(self, Y: np.ndarray, X: np.ndarray) -> np.ndarray:
-        if batched(Y, X) and Y.ndim == 3 and X.ndim == 3:
-            return K.minus(3, Y, X)
-        return self.log(self.inverse(X) @ Y)
-
     def adjoint(self, T: np.ndarray) -> np.ndarray:
         """``Ad(T) = [[R, [t_y, -t_x]^T], [0, 1]]``."""
         A = np.zeros(T.shape[:-2] + (3, 3))
@@ -102,7 +87,9 @@ class _SE2(LieGroup):
         t2 = th * th
         mid = np.abs(th) < _MID
         tm = np.where(mid, 1.0, th)
-        tms = np.where(mid, th * (1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0), (tm - np.sin(tm)) / tm**2)
+        tms = np.where(
+            mid, th * (1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0), (tm - np.sin(tm)) / tm**2
+        )
         omc = np.where(small, 0.5 - t2 / 24.0, 2.0 * np.sin(0.5 * ts) ** 2 / (ts * ts))
         J = np.zeros(xi.shape[:-1] + (3, 3))
         J[..., 0, 0] = a
@@ -113,12 +100,6 @@ class _SE2(LieGroup):
         J[..., 1, 2] = r1 * omc + r2 * tms
         J[..., 2, 2] = 1.0
         return J
-
-    def jr_inv(self, xi: np.ndarray) -> np.ndarray:
-        xi = np.asarray(xi, dtype=np.float64)
-        if batched(xi) and xi.ndim == 2:
-            return K.jr_inv(3, xi)
-        return np.linalg.inv(self.jr(xi))
 
     def jl_inv(self, xi: np.ndarray) -> np.ndarray:
         return np.linalg.inv(self.jl(xi))

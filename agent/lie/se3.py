@@ -7,20 +7,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.kernels import lie as K
-from agent.lie.base import Jacobians, LieGroup, batched
+from agent.lie.base import Jacobians, LieGroup, homogeneous
 from agent.lie.rn import R3
 from agent.lie.so3 import SO3, hat
 
 _SMALL = 1e-2
 
 
-def _make(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.zeros(R.shape[:-2] + (4, 4))
-    T[..., :3, :3] = R
-    T[..., :3, 3] = t
-    T[..., 3, 3] = 1.0
-    return T
+_make = homogeneous
 
 
 def _q_left(rho: np.ndarray, th: np.ndarray) -> np.ndarray:
@@ -53,6 +47,7 @@ class _SE3(LieGroup):
     dim = 6
     point_shape = (4, 4)
     acts_on = R3
+    compiled = True
     SMALL = _SMALL
 
     @staticmethod
@@ -87,16 +82,6 @@ class _SE3(LieGroup):
         Rt = np.swapaxes(T[..., :3, :3], -1, -2)
         return _make(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
 
-    def plus(self, X: np.ndarray, d: np.ndarray) -> np.ndarray:
-        if batched(X, d) and X.ndim == 3 and d.ndim == 2:
-            return K.plus(X, d)
-        return X @ self.exp(d)
-
-    def minus(self, Y: np.ndarray, X: np.ndarray) -> np.ndarray:
-        if batched(Y, X) and Y.ndim == 3 and X.ndim == 3:
-            return K.minus(6, Y, X)
-        return self.log(self.inverse(X) @ Y)
-
     def adjoint(self, T: np.ndarray) -> np.ndarray:
         """``Ad(T) = [[R, [t]x R], [0, R]]`` for the [rho, theta] order."""
         R = T[..., :3, :3]
@@ -119,12 +104,9 @@ class _SE3(LieGroup):
     def jr(self, xi: np.ndarray) -> np.ndarray:
         return self.jl(-np.asarray(xi, dtype=np.float64))
 
-    def jr_inv(self, xi: np.ndarray) -> np.ndarray:
+    def _jr_inv(self, xi: np.ndarray) -> np.ndarray:
         """Closed form ``[[A, -A Q A], [0, A]]``, ``A = Jr_SO3(theta)^-1``,
         ``Q = Q(-rho, -theta)``."""
-        xi = np.asarray(xi, dtype=np.float64)
-        if batched(xi) and xi.ndim == 2:
-            return K.jr_inv(6, xi)
         rho, th = xi[..., :3], xi[..., 3:]
         A = SO3.jr_inv(th)
         Q = _q_left(-rho, -th)

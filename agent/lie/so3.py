@@ -12,6 +12,8 @@ import numpy as np
 from agent.lie.base import Jacobians, LieGroup
 
 _SMALL = 1e-5  # below this angle, series expansions are exact to float64
+_JRINV_SMALL = 1e-3  # below this angle, Jr^-1 uses its series
+_LOG_NEAR_PI = -0.99  # below this cos(angle), Log uses the symmetric part
 
 
 def hat(w: np.ndarray) -> np.ndarray:
@@ -72,7 +74,7 @@ class _SO3(LieGroup):
         sin_t = np.linalg.norm(v, axis=-1)
         theta = np.arctan2(sin_t, cos_t)
         small = theta < _SMALL
-        near_pi = cos_t < -0.99
+        near_pi = cos_t < _LOG_NEAR_PI
         safe_sin = np.where(small | near_pi, 1.0, sin_t)
         scale = np.where(small, 1.0 + theta * theta / 6.0, theta / safe_sin)
         w = v * scale[..., None]
@@ -102,7 +104,7 @@ class _SO3(LieGroup):
         ``d = 1/t^2 - (1 + cos t) / (2 t sin t)`` (series ``1/12 + t^2/720`` near 0)."""
         w = np.asarray(w, dtype=np.float64)
         theta = np.linalg.norm(w, axis=-1)
-        small = theta < 1e-3
+        small = theta < _JRINV_SMALL
         ts = np.where(small, 1.0, theta)
         d = np.where(
             small,

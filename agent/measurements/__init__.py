@@ -26,4 +26,4 @@ def model(name: str) -> MeasurementModel:
         ) from None
 
 
-__all__ = ["MODELS", "MeasurementModel", "model"]
+__all__ = ["MODELS", "RANGE_BEARING", "RANGE_ONLY", "MeasurementModel", "model"]

@@ -21,6 +21,11 @@ class MeasurementModel(ABC):
     def predict(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``h(p)`` (..., m) and ``dh/dp`` (..., m, d)."""
 
+    def measure(self, p: np.ndarray) -> np.ndarray:
+        """The noise-free measurement of ``p`` (..., d), what the simulated world adds noise
+        to: ``h(p)`` (a model may write it as the world computes it, see range-bearing)."""
+        return self.predict(p)[0]
+
     def residual(self, h: np.ndarray, z: np.ndarray) -> np.ndarray:
         """``h - z`` (a model with angles wraps them to (-pi, pi])."""
         return h - z

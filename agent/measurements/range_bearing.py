@@ -47,6 +47,16 @@ class RangeBearing(MeasurementModel):
     def predict(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return _h3(p) if p.shape[-1] == 3 else _h2(p)
 
+    def measure(self, p: np.ndarray) -> np.ndarray:
+        """``h(p)`` written with ``norm`` and ``hypot``, as the simulated world has always
+        computed its measurements (the same values as :meth:`predict` to rounding; kept so
+        that the worlds of recorded runs are bitwise the same)."""
+        r = np.linalg.norm(p, axis=-1)
+        az = np.arctan2(p[..., 1], p[..., 0])
+        if p.shape[-1] == 2:
+            return np.stack([r, az], -1)
+        return np.stack([r, az, np.arctan2(p[..., 2], np.hypot(p[..., 0], p[..., 1]))], -1)
+
     def residual(self, h: np.ndarray, z: np.ndarray) -> np.ndarray:
         """``h - z``, the bearing angles wrapped to (-pi, pi]."""
         r = h - z

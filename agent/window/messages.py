@@ -27,14 +27,10 @@ class ConstantMessage(FactorType):
     any stored message, transported from its point to the variable's current estimate every
     time it is used."""
 
-    kind = keys.F_WINDOW_PRIOR
     constant = True
 
     def __init__(self, space: LieGroup) -> None:
-        self.slots = (space,)
-        self.res_dim = space.dim
-        self.name = f"window_prior_{space.name}"
-        self.consts = {}
+        super().__init__(f"window_prior_{space.name}", keys.F_WINDOW_PRIOR, (space,), space.dim)
 
     def linearise(self, X, c):  # pragma: no cover - the engine never calls it
         raise NotImplementedError("a constant-message factor has no measurement model")
@@ -53,6 +49,9 @@ def window_prior_key(var_key: int) -> int:
 
 @dataclass
 class MarginaliseStats:
+    """What one slide removed (variables, factors, edges), and how many priors it made
+    or merged into."""
+
     vars_removed: int = 0
     factors_removed: int = 0
     edges_removed: int = 0

@@ -43,8 +43,8 @@ def _insert(values: gtsam.Values, group: str, key: int, x: np.ndarray) -> None:
         values.insert(key, gtsam.Pose2(x[0, 2], x[1, 2], math.atan2(x[1, 0], x[0, 0])))
     elif group == "R3":
         values.insertPoint3(key, np.asarray(x, dtype=np.float64))
-    else:
-        values.insertPoint2(key, np.asarray(x, dtype=np.float64))
+    else:  # Point2 is a 2-vector in GTSAM's Python API (there is no insertPoint2)
+        values.insert(key, np.asarray(x, dtype=np.float64))
 
 
 def _read(values: gtsam.Values, group: str, key: int) -> np.ndarray:
@@ -74,7 +74,9 @@ def _noise(L: np.ndarray, group: str | None, robust: bool) -> gtsam.noiseModel.B
             L = L[np.ix_(PERM[group], PERM[group])]
         noise = gtsam.noiseModel.Gaussian.Information(L)
     if robust:
-        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.DCS.Create(DCS_PHI), noise)
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.DCS.Create(DCS_PHI), noise
+        )
     return noise
 
 
@@ -210,7 +212,9 @@ def _native(ft: FactorType) -> Callable[[list[int], np.ndarray, Any], Any] | Non
     if isinstance(ft, Prior):
         make = {
             "SE3": lambda k, Z, n: gtsam.PriorFactorPose3(k[0], gtsam.Pose3(Z), n),
-            "SE2": lambda k, Z, n: gtsam.PriorFactorPose2(k[0], gtsam.Pose2(Z[0, 2], Z[1, 2], math.atan2(Z[1, 0], Z[0, 0])), n),
+            "SE2": lambda k, Z, n: gtsam.PriorFactorPose2(
+                k[0], gtsam.Pose2(Z[0, 2], Z[1, 2], math.atan2(Z[1, 0], Z[0, 0])), n
+            ),
             "R3": lambda k, Z, n: gtsam.PriorFactorPoint3(k[0], np.asarray(Z, dtype=np.float64), n),
             "R2": lambda k, Z, n: gtsam.PriorFactorPoint2(k[0], np.asarray(Z, dtype=np.float64), n),
         }
@@ -361,7 +365,9 @@ def levenberg_marquardt(
             return LMResult(values, iterations, inner, error)
 
 
-def solve_lm(fg: FactorGraph, robust: bool = False, settings: LMSettings | None = None) -> dict[str, Any]:
+def solve_lm(
+    fg: FactorGraph, robust: bool = False, settings: LMSettings | None = None
+) -> dict[str, Any]:
     """Batch LM over every variable and factor of ``fg``, from its current points; writes
     the solution back. Errors are GTSAM's ``0.5 * sum |r|^2_Sigma`` (robust-weighted when
     ``robust``); ``iterations`` counts accepted steps, ``inner_iterations`` linear solves."""

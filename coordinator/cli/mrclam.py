@@ -9,9 +9,14 @@ from pathlib import Path
 
 from rich.console import Console
 
-from agent.gbp.settings import GBPSettings
 from agent.window import WINDOW_PRIORS
-from coordinator.cli.options import ConfigError, default_out, named_tasks, progress_bar
+from coordinator.cli.options import (
+    ConfigError,
+    default_out,
+    gbp_settings,
+    named_tasks,
+    progress_bar,
+)
 from coordinator.runs.result import print_report
 
 
@@ -81,26 +86,11 @@ def cmd_mrclam(a: argparse.Namespace) -> int:
         raise ConfigError(
             f"--solver map: runs in process (centralised); --backend {a.backend} is for GBP"
         )
-    gbp = GBPSettings(
-        seed=a.seed,
-        robust=a.robust,
-        dropout_internal=a.dropout,
-        dropout_external=a.dropout,
-        iters_per_step=a.iters,
-    )
+    fields = "dataset dt duration t_start window window_prior calib calib_noise seed backend"
     cfg = MrclamConfig(
-        dataset=a.dataset,
-        dt=a.dt,
-        duration=a.duration,
-        t_start=a.t_start,
-        window=a.window,
-        window_prior=a.window_prior,
-        calib=a.calib,
-        calib_noise=a.calib_noise,
-        seed=a.seed,
-        gbp=gbp,
-        backend=a.backend,
+        gbp=gbp_settings(a),
         range_sigma_per_m=a.range_sigma_per_m,
+        **{k: getattr(a, k) for k in fields.split()},
     )
     try:
         ds = load(cfg)

@@ -85,15 +85,7 @@ def config_from_args(a: argparse.Namespace, solver: str = "gbp") -> RunConfig:
                 raise ConfigError(
                     f"--partitions: robot {r} does not exist (robots 0..{a.robots - 1})"
                 )
-    gbp = GBPSettings(
-        seed=a.seed,
-        calib=a.calib,
-        robust=a.robust,
-        dropout_internal=a.dropout,
-        dropout_external=a.dropout,
-        lambda_max=None if a.paper_lambda else a.lambda_max,
-        iters_per_step=a.iters,
-    )
+    gbp = gbp_settings(a, calib=a.calib, lambda_max=None if a.paper_lambda else a.lambda_max)
     return RunConfig(
         world=WorldConfig(
             robots=a.robots, steps=a.steps, seed=a.seed, outliers=a.outliers, sensor=a.sensor
@@ -103,6 +95,18 @@ def config_from_args(a: argparse.Namespace, solver: str = "gbp") -> RunConfig:
             comm_range=a.comm_range, loss=a.comm_loss, partitions=parts, seed=a.seed
         ),
         solver=solver,
+    )
+
+
+def gbp_settings(a: argparse.Namespace, **extra: object) -> GBPSettings:
+    """The GBP settings of ``--seed --robust --dropout --iters`` (and ``extra``)."""
+    return GBPSettings(
+        seed=a.seed,
+        robust=a.robust,
+        dropout_internal=a.dropout,
+        dropout_external=a.dropout,
+        iters_per_step=a.iters,
+        **extra,
     )
 
 

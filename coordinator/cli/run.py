@@ -10,6 +10,7 @@ from pathlib import Path
 from rich.console import Console
 
 from agent.envsettings import source
+from agent.session import ROUTER_TIMEOUT_HELP
 from coordinator.cli.options import (
     ConfigError,
     add_run_options,
@@ -49,12 +50,7 @@ def add(sub) -> argparse.ArgumentParser:  # noqa: ANN001
     pc.add_argument("--rate", type=float, default=20.0)
     pc.add_argument("--join-timeout", type=float, default=120.0)
     pc.add_argument("--report-timeout", type=float, default=60.0)
-    pc.add_argument(
-        "--router-timeout",
-        type=float,
-        default=30.0,
-        help="seconds to wait for the router before failing",
-    )
+    pc.add_argument("--router-timeout", type=float, default=30.0, help=ROUTER_TIMEOUT_HELP)
     pc.add_argument("--faults", type=Path, default=None, help="a YAML fault schedule")
     pc.add_argument(
         "--fault-backend",

@@ -1,20 +1,15 @@
-"""The emulator in containers (``swarm compose-run``): the image, the compose project, the
-coordinator's log followed, every container's peak memory, the run's files kept.
+"""The emulator in containers: the image, the compose project, the coordinator's log
+followed, every container's peak memory, the run's files kept.
 
-``swarm compose-run`` takes the options of ``swarm run`` plus ``--faults FILE``: it checks
-every setting and the schedule first (failing at once, naming the bad one), builds the
-image if needed (``docker/build-image.sh``), brings up a compose project of its own (router,
-coordinator told to wait for N joins, N agents; with ``--sites 2`` two networks with a
-router each, the routers connected), follows the coordinator's log, samples every
-container's peak memory, waits for the end, keeps every log under ``--out DIR`` (the agents'
-JSON lines, the coordinator's log, results.json, and the containers' output in
-compose.log), prints the report of ``swarm run`` and tears the project down: on success,
-on failure and on Ctrl-C.
-
-``swarm fault KIND VALUE [--for N] [--at STEP] ...`` asks the coordinator of a running
-swarm (a query on ``swarm/<run>/ctl/fault``) to apply one fault; it answers with the step
-it will be applied at, or why not. Inside compose:
-``docker compose -p PROJECT exec coordinator swarm fault kill 3``.
+``swarm compose-run`` (:mod:`coordinator.cli.compose`) checks every setting and the
+schedule first, then: :func:`build_image` if needed (``docker/build-image.sh``),
+:func:`prepare_out` (the run's folder under ``--out DIR``), and a :class:`Project` of its
+own through its life cycle: ``up`` (router, coordinator told to wait for N joins, N
+agents; with ``--sites 2`` two networks with a router each, the routers connected),
+``follow`` the coordinator's log while a :class:`MemorySampler` samples every container's
+peak memory, ``collect`` every log (the agents' JSON lines, the coordinator's log,
+results.json, and the containers' output in compose.log) and ``close`` (down: on
+success, on failure and on Ctrl-C).
 """
 
 from __future__ import annotations
@@ -22,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -31,9 +27,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_IMAGE = "gbp-swarm:latest"
 COMPOSE_FILES = {1: "compose.yaml", 2: "compose.two-sites.yaml"}
+#: Where the coordinator's container finds the run's schedule (``GBP_SWARM_FAULTS``, mounted).
+FAULTS_IN_CONTAINER = "/faults/schedule.yaml"
 
 
 class ComposeError(RuntimeError):
@@ -175,12 +173,12 @@ class MemorySampler(threading.Thread):
         super().__init__(name="memory-sampler", daemon=True)
         self.client, self.project, self.period = client, project, period
         self.peaks: dict[str, dict[str, Any]] = {}
-        self._stop = threading.Event()
+        self._halt = threading.Event()
 
     def run(self) -> None:
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             self.sample()
-            self._stop.wait(self.period)
+            self._halt.wait(self.period)
 
     def sample(self) -> None:
         try:
@@ -199,7 +197,7 @@ class MemorySampler(threading.Thread):
             rec["peak"] = max(rec["peak"], b)
 
     def stop(self) -> None:
-        self._stop.set()
+        self._halt.set()
         self.sample()
 
 
@@ -329,22 +327,138 @@ def _memory_summary(peaks: dict[str, dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _print_memory(console: Any, Table: Any, mem: dict[str, Any]) -> None:
-    t = Table(title="peak memory per container (MB)")
-    for col in ("service", "containers", "median", "max", "total"):
-        t.add_column(col, justify="right")
-    for svc, s in mem["by_service"].items():
-        t.add_row(
-            svc,
-            str(s["containers"]),
-            f"{s['median_mb']:.0f}",
-            f"{s['max_mb']:.0f}",
-            f"{s['total_mb']:.0f}",
+# ----------------------------------------------------------------------------- a project
+
+
+def prepare_out(out: Path, schedule: Path | None) -> Path | None:
+    """The run's folder, without the files of an earlier run in it; the schedule copied
+    into its ``faults`` folder, which is returned (compose mounts it at ``/faults``)."""
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in ("results.json", "coordinator.jsonl", "estimates.npz", "compose.log"):
+        (out / stale).unlink(missing_ok=True)
+    if schedule is None:
+        return None
+    faults_dir = out / "faults"
+    faults_dir.mkdir(exist_ok=True)
+    shutil.copy(schedule, faults_dir / "schedule.yaml")
+    return faults_dir
+
+
+class Project:
+    """The compose project of one run, through its life cycle: :meth:`up`, :meth:`follow`
+    the coordinator's log to its end, :meth:`collect` the logs, results and memory peaks,
+    :meth:`close` (down). Its clock starts when it is made."""
+
+    def __init__(
+        self,
+        command: list[str],
+        file: Path,
+        name: str,
+        client: Any,
+        out: Path,
+        swarm: dict[str, str],
+        faults_dir: Path | None,
+        sites: int,
+        robots: int,
+        image: str,
+        sample_period: float,
+    ) -> None:
+        """``command``: :func:`compose_command`; ``swarm``: the programs' settings
+        (:func:`swarm_env`); ``faults_dir``: :func:`prepare_out`'s."""
+        self.name, self.client, self.out = name, client, out
+        self.sites, self.robots, self.image = sites, robots, image
+        self.base = [*command, "-f", str(file), "-p", name]
+        # SWARM_* for the programs, GBP_SWARM_* for compose
+        self.env = {k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}
+        self.env |= swarm
+        self.env |= {
+            "COMPOSE_PROJECT_NAME": name,
+            "GBP_SWARM_IMAGE": image,
+            "GBP_SWARM_RUNS": str(out.parent),
+            "GBP_SWARM_FAULTS": str(faults_dir or (ROOT / "faults")),
+        }
+        self.sampler = MemorySampler(client, name, period=sample_period)
+        self.coordinator: Any = None
+        self.t0 = time.perf_counter()
+        self.up_s = 0.0
+        self.wall_s = 0.0
+
+    def dc(
+        self, *args: str, check: bool = True, timeout: float = 600
+    ) -> subprocess.CompletedProcess:
+        """``docker compose -f FILE -p NAME ARGS``; ComposeError if it fails and ``check``."""
+        r = subprocess.run(
+            [*self.base, *args], env=self.env, capture_output=True, text=True, timeout=timeout
         )
-    console.print(t)
-    rss = mem.get("agent_process_rss_mb") or {}
-    if rss:
-        console.print(
-            f"(cgroup peaks include page cache) agent process peak RSS: median "
-            f"{rss['median']:.0f} MB, max {rss['max']:.0f} MB over {rss['agents']:.0f} agents"
-        )
+        if check and r.returncode != 0:
+            raise ComposeError(
+                f"{' '.join(self.base[:1] + list(args))} failed: {(r.stderr or '')[-3000:]}"
+            )
+        return r
+
+    def scale(self) -> list[str]:
+        """The agents of each site: all of them on one, half (rounded up) on site A of two."""
+        if self.sites == 1:
+            return ["--scale", f"agent={self.robots}"]
+        na = (self.robots + 1) // 2
+        return ["--scale", f"agent_a={na}", "--scale", f"agent_b={self.robots - na}"]
+
+    def up(self) -> None:
+        """Start every service; sample memory from now on."""
+        self.dc("up", "-d", "--no-build", "--remove-orphans", *self.scale())
+        self.up_s = time.perf_counter() - self.t0
+        self.sampler.start()
+        self.coordinator = _service_container(self.client, self.name, "coordinator")
+
+    def follow(self, on_record: Callable[[dict[str, Any]], None], timeout: float) -> None:
+        """Pass each new line of the coordinator's log to ``on_record`` until its container
+        exits (ComposeError after ``timeout`` seconds)."""
+        log_path = self.out / "coordinator.jsonl"
+        pos = 0
+        deadline = time.monotonic() + timeout
+        while True:
+            recs, pos = follow_log(log_path, pos)
+            for r in recs:
+                on_record(r)
+            self.coordinator.reload()
+            if self.coordinator.status in ("exited", "dead"):
+                return
+            if time.monotonic() > deadline:
+                raise ComposeError(f"--timeout: the run did not end within {timeout:g} s")
+            time.sleep(0.5)
+
+    def collect(self, build_s: float) -> dict[str, Any]:
+        """After the coordinator's end: every container's output in ``compose.log``, and
+        ``results.json`` with a ``compose`` record (timings, memory), returned.
+        ComposeError with the output's tail if the coordinator failed."""
+        code = int(self.coordinator.attrs["State"]["ExitCode"])
+        self.wall_s = time.perf_counter() - self.t0
+        self.sampler.stop()
+        # give the agents a moment to write their bye and exit
+        _wait_services_exit(self.client, self.name, ("agent", "agent_a", "agent_b"), 20.0)
+        self.sampler.sample()
+        logs = self.dc("logs", "--no-color", check=False, timeout=120)
+        (self.out / "compose.log").write_text(logs.stdout or "")
+        if code != 0 or not (self.out / "results.json").exists():
+            tail = "\n".join((logs.stdout or "").splitlines()[-40:])
+            raise ComposeError(f"the coordinator exited with code {code}; last output:\n{tail}")
+        res = json.loads((self.out / "results.json").read_text())
+        mem = _memory_summary(self.sampler.peaks)
+        mem["agent_process_rss_mb"] = _agent_rss(self.out / "logs")
+        res["compose"] = {
+            "project": self.name,
+            "sites": self.sites,
+            "image": self.image,
+            "build_s": build_s,
+            "up_s": self.up_s,
+            "wall_s": self.wall_s,
+            "memory": mem,
+        }
+        (self.out / "results.json").write_text(json.dumps(res, indent=1))
+        return res
+
+    def close(self, keep: bool = False) -> None:
+        """Stop sampling; unless ``keep``, take the project down with its volumes."""
+        self.sampler.stop()
+        if not keep:
+            self.dc("down", "-v", "--remove-orphans", "--timeout", "5", check=False, timeout=300)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from coordinator.runtime.faults import CONTAINER_ACTIONS, FaultError
+from coordinator.runtime.faults import CONTAINER_ACTIONS, FaultError, NoBackend
 
 CHAIN = "GBP_FAULT"
 
@@ -122,31 +122,29 @@ class DockerBackend:
             return f"iptables in {ident[0]}: egress drop {100 * loss:.1f} %"
         raise FaultError(f"container {ident[0]}: neither netem nor iptables work (NET_ADMIN?)")
 
+    def _thawed(self, ident: tuple[str, int]) -> Any:
+        """The robot's container, unpaused if it was paused (its status as it was)."""
+        c = self._container(ident)
+        c.reload()
+        if c.status == "paused":
+            c.unpause()
+        return c
+
     def pause(self, robot: int, ident: tuple[str, int]) -> str:
         c = self._container(ident)
         c.pause()
         return f"docker pause {c.name}"
 
     def unpause(self, robot: int, ident: tuple[str, int]) -> str:
-        c = self._container(ident)
-        c.reload()
-        if c.status == "paused":
-            c.unpause()
-        return f"docker unpause {c.name}"
+        return f"docker unpause {self._thawed(ident).name}"
 
     def kill(self, robot: int, ident: tuple[str, int]) -> str:
-        c = self._container(ident)
-        c.reload()
-        if c.status == "paused":
-            c.unpause()
+        c = self._thawed(ident)
         c.kill()
         return f"docker kill {c.name}"
 
     def restart(self, robot: int, ident: tuple[str, int]) -> str:
-        c = self._container(ident)
-        c.reload()
-        if c.status == "paused":
-            c.unpause()
+        c = self._thawed(ident)
         if c.status in ("running", "paused", "restarting"):
             c.stop(timeout=10)
         c.start()
@@ -157,8 +155,6 @@ def make_backend(kind: str, kinds: set[str]) -> Any:
     """The backend for ``--fault-backend`` (auto: docker when container faults are
     scheduled or the socket is there, else none)."""
     import os
-
-    from coordinator.runtime.faults import NoBackend
 
     if kind == "none":
         return NoBackend()

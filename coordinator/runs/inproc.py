@@ -107,9 +107,7 @@ class IterationInfo:
 class Counters:
     delivered: int = 0
     max_lambda: float = 0.0
-    max_size: dict[str, int] = field(
-        default_factory=lambda: {"vars": 0, "factors": 0, "edges": 0}
-    )
+    max_size: dict[str, int] = field(default_factory=lambda: {"vars": 0, "factors": 0, "edges": 0})
 
 
 def run_schedule(

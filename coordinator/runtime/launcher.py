@@ -9,7 +9,7 @@ command); the agents and their behaviour are the same either way.
 
 With a fault schedule the coordinator can pause (SIGSTOP), kill (SIGKILL) and restart
 agents (a new process on the same journal, which rejoins under its old id), see
-:class:`coordinator.faults.ProcessBackend`; when the schedule kills or restarts robots each
+:class:`coordinator.runtime.faults.ProcessBackend`; when the schedule kills or restarts robots each
 agent keeps a journal in ``OUT/journal/slot-<i>``.
 """
 
@@ -169,7 +169,7 @@ def run_emulator(
 
     ``scenario``: what the coordinator plays (default: the simulated world of
     ``cfg.world``), see :class:`coordinator.process.Coordinator`. ``faults``: a validated
-    schedule (:func:`coordinator.faults.load_schedule`), applied to the agent processes.
+    schedule (:func:`coordinator.runtime.faults.load_schedule`), applied to the agent processes.
     ``on_started(procs)`` is called once the agents are started; ``procs`` is the live
     list (a restarted agent replaces its slot's entry). ``journal``: give each agent a
     journal in ``out_dir/journal`` (default: when the schedule kills or restarts robots;

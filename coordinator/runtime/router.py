@@ -1,7 +1,7 @@
 """The swarm's Zenoh router, as its own process (compose's `router` service).
 
-    python -m coordinator.router --listen tcp/0.0.0.0:7447 [--connect tcp/other:7447 ...]
-    python -m coordinator.router --health [--endpoint tcp/127.0.0.1:7447]
+    python -m coordinator.runtime.router --listen tcp/0.0.0.0:7447 [--connect tcp/other:7447 ...]
+    python -m coordinator.runtime.router --health [--endpoint tcp/127.0.0.1:7447]
 
 The configuration is the swarm's one session configuration (:mod:`agent.session`) in router
 mode with the listen and connect endpoints given here; other routers given with --connect
@@ -107,7 +107,7 @@ def run(listen: Sequence[str], connect: Sequence[str], lease_ms: int | None = No
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m coordinator.router", description=(__doc__ or "").split("\n\n")[0]
+        prog="python -m coordinator.runtime.router", description=(__doc__ or "").split("\n\n")[0]
     )
     p.add_argument(
         "--listen",

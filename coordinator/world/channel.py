@@ -6,7 +6,7 @@ step ``t`` is delivered iff the link is up and
 
     uniform(seed, LOSS_TAG, sender, receiver, t, k) >= loss
 
-so both backends make the same decisions. Faults of a schedule (:mod:`coordinator.faults`)
+so both backends make the same decisions. Faults of a schedule (:mod:`coordinator.runtime.faults`)
 come on top by step: partitions replace the configured ones, and per-robot impairments
 raise the loss of every link of that robot (:func:`agent.transport.link_loss`).
 

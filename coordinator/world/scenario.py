@@ -23,7 +23,7 @@ class Estimates(NamedTuple):
 
     T_WB: np.ndarray
     T_BS: np.ndarray
-    t_BM: np.ndarray
+    t_BM: np.ndarray  # noqa: N815 - the paper's name
 
 
 class Scenario(Protocol):

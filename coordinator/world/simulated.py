@@ -27,7 +27,7 @@ import numpy as np
 
 import protocol as P
 from agent.lie import SE3, SO3
-from agent.measurements import model
+from agent.measurements import RANGE_BEARING, model
 from coordinator.world.scenario import Estimates, dead_reckoning
 
 DEG = np.pi / 180.0
@@ -84,16 +84,6 @@ def euler_zyx(a: np.ndarray) -> np.ndarray:
     ez = np.zeros(a.shape)
     ez[..., 2] = a[..., 2]
     return SO3.exp(ez) @ SO3.exp(ey) @ SO3.exp(ex)
-
-
-def range_bearing(p: np.ndarray) -> np.ndarray:
-    """(r, azimuth, elevation) of points p (..., 3) in the sensor frame: the geometry that
-    decides who sees whom."""
-    rxy = np.hypot(p[..., 0], p[..., 1])
-    return np.stack(
-        [np.linalg.norm(p, axis=-1), np.arctan2(p[..., 1], p[..., 0]), np.arctan2(p[..., 2], rxy)],
-        -1,
-    )
 
 
 class World:
@@ -209,11 +199,12 @@ class World:
         # p[a, b]: marker of b in the sensor frame of a
         R_WS = T_WS[:, :3, :3]
         p = np.einsum("aji,abj->abi", R_WS, m_W[None, :, :] - T_WS[:, None, :3, 3])
-        zt = range_bearing(p)
+        zt = RANGE_BEARING.measure(p)  # the geometry that decides who sees whom
         fov = cfg.fov_deg * DEG
         vis = (np.abs(zt[..., 1]) < fov) & (np.abs(zt[..., 2]) < fov)
         np.fill_diagonal(vis, False)
         m = self.model
+        zm = zt if m is RANGE_BEARING else m.measure(p)
         sigma = m.sigma(3, nz.range_m, nz.bearing)
         bounds = m.bounds(3, cfg.box_m * np.sqrt(3.0), fov)
         out: list[list[P.Observation]] = []
@@ -222,7 +213,7 @@ class World:
             cand = cand[np.argsort(zt[a, cand, 0], kind="stable")][: cfg.max_observed]
             row = []
             for b in cand:
-                z = m.predict(p[a, b])[0] + rng.normal(size=len(sigma)) * sigma
+                z = zm[a, b] + rng.normal(size=len(sigma)) * sigma
                 if cfg.outliers > 0.0 and rng.uniform() < cfg.outliers:
                     z = np.array([rng.uniform(lo, hi) for lo, hi in bounds])
                 row.append(

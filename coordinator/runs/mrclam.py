@@ -1,0 +1,181 @@
+"""Runs on MR.CLAM (Table II): in process, their results and their output files.
+
+:func:`run_inproc` drives the replay (:class:`coordinator.world.mrclam.MrclamScenario`) with
+the one schedule, robots on a shared graph sliding their windows together; the emulator
+runs it with :func:`coordinator.runtime.launcher.run_emulator` (``scenario=``) and
+:func:`result` assembles either into the results schema with the calibration report.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.lie import SE2
+from coordinator.runs import schedule as S
+from coordinator.runs.inproc import Swarm, run_schedule
+from coordinator.runs.metrics import metrics
+from coordinator.runs.result import RunResult
+from coordinator.world.channel import Channel, ChannelConfig
+from coordinator.world.datasets.mrclam import PlanarDataset
+from coordinator.world.mrclam import MrclamConfig, MrclamScenario, load, xytheta_to_se2
+from coordinator.world.scenario import Estimates
+
+ESTIMATE_TAKEN = "each T_WB[k] when it leaves the window; the last window at the end"
+
+
+def calibration_report(T_BS: np.ndarray, t_BM: np.ndarray, given: np.ndarray) -> dict[str, Any]:
+    """Per robot: the given and the estimated sensor extrinsic as (x [m], y [m], theta
+    [deg]) offsets from the identity, and the estimated marker position."""
+
+    def xyt(T: np.ndarray) -> list[list[float]]:
+        p = SE2.to_xytheta(T)
+        p[..., 2] = np.degrees(p[..., 2])
+        return p.tolist()
+
+    def norms(T: np.ndarray) -> dict[str, float]:
+        p = SE2.to_xytheta(T)
+        return {
+            "t_rmse_m": float(np.sqrt(np.mean(np.sum(p[:, :2] ** 2, -1)))),
+            "r_rmse_deg": float(np.degrees(np.sqrt(np.mean(p[:, 2] ** 2)))),
+        }
+
+    return {
+        "given_T_BS_xy_deg": xyt(given),
+        "estimated_T_BS_xy_deg": xyt(T_BS),
+        "estimated_t_BM": np.asarray(t_BM).tolist(),
+        "given_offset": norms(given),
+        "estimated_offset": norms(T_BS),
+    }
+
+
+def result(
+    cfg: MrclamConfig,
+    sc: MrclamScenario,
+    est: Estimates,
+    init: Estimates,
+    history: list[dict[str, Any]],
+    wall_s: float,
+    traffic: dict[str, Any],
+    backend: str,
+) -> RunResult:
+    """The results schema of a MR.CLAM run, with ``calibration`` and ``data``."""
+    gt = sc.truth()
+    given = np.stack([p.sensor_calib for p in sc.priors])
+    config = cfg.to_dict() | {
+        "robots": sc.n,
+        "steps": sc.steps,
+        "subjects": sc.subjects,
+        "t0": float(sc.ds.times[0]),
+        "estimate_taken": ESTIMATE_TAKEN,
+        "backend": backend,
+    }
+    return RunResult(
+        config=config,
+        initial=metrics(*init, *gt),
+        final=metrics(*est, *gt),
+        history=history,
+        wall_s=wall_s,
+        traffic=traffic,
+        extra={
+            "calibration": calibration_report(est.T_BS, est.t_BM, given),
+            "data": {
+                "grid_times": int(sc.ds.times.shape[0]),
+                "robot_observations": int(sum(len(x) for s in sc._obs for x in s)),
+                "landmark_observations": int(sum(len(x) for s in sc._lms for x in s)),
+                "unused_first_step_observations": sc.unused_first_step,
+                "dropped_unknown_barcodes": sc.ds.dropped_unknown_barcodes,
+            },
+        },
+        estimates=est,
+    )
+
+
+def run_inproc(
+    cfg: MrclamConfig,
+    ds: PlanarDataset | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> RunResult:
+    """All robots in this process, one shared graph, remote edges through the channel."""
+    t0 = time.perf_counter()
+    sc = MrclamScenario(load(cfg) if ds is None else ds, cfg)
+    swarm = Swarm.of(sc, cfg.settings)
+    sched = S.Schedule(sc.steps, cfg.settings.iters_per_step, window=sc.window)
+    history, c = run_schedule(swarm, sched, Channel(ChannelConfig(seed=cfg.seed)), progress)
+    traffic = {
+        "inter_robot_messages_delivered": c.delivered,
+        "max_lambda": c.max_lambda,
+        **{f"max_graph_{k}": v for k, v in c.max_size.items()},
+    }
+    wall = time.perf_counter() - t0
+    return result(cfg, sc, swarm.estimates(), swarm.initial(), history, wall, traffic, "inproc")
+
+
+# ------------------------------------------------------------------------------ outputs
+def yaw_quaternion(theta: np.ndarray) -> np.ndarray:
+    """(qx, qy, qz, qw) of a rotation by ``theta`` about z."""
+    h = 0.5 * np.asarray(theta)
+    z = np.zeros_like(h)
+    return np.stack([z, z, np.sin(h), np.cos(h)], -1)
+
+
+def write_tum(path: Path, times: np.ndarray, T: np.ndarray) -> None:
+    """TUM trajectory file (``timestamp x y z qx qy qz qw``, z = 0) of SE(2) poses."""
+    p = SE2.to_xytheta(T)
+    q = yaw_quaternion(p[:, 2])
+    rows = np.column_stack([times, p[:, 0], p[:, 1], np.zeros(len(p)), q])
+    np.savetxt(path, rows, fmt="%.9f", delimiter=" ")
+
+
+def write_outputs(out_dir: Path, res: RunResult, ds: PlanarDataset) -> dict[str, Path]:
+    """results.json, TUM files per robot (estimate and ground truth) and a PNG plot."""
+    paths = {"results": res.write(out_dir)}
+    assert res.estimates is not None
+    tum = out_dir / "tum"
+    tum.mkdir(exist_ok=True)
+    for i, r in enumerate(ds.robots):
+        write_tum(tum / f"robot{r.subject}_est.tum", ds.times, res.estimates.T_WB[i])
+        write_tum(tum / f"robot{r.subject}_gt.tum", ds.times, xytheta_to_se2(r.gt))
+    paths["tum"] = tum
+    paths["plot"] = plot_trajectories(out_dir / "trajectories.png", res, ds)
+    return paths
+
+
+def plot_trajectories(path: Path, res: RunResult, ds: PlanarDataset) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    assert res.estimates is not None
+    T_WB = res.estimates.T_WB
+    n = len(ds.robots)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.4), squeeze=False)
+    lm = np.stack([xy for xy, _ in ds.landmarks.values()]) if ds.landmarks else np.zeros((0, 2))
+    cfg = res.config
+    for i, (ax, r) in enumerate(zip(axes[0], ds.robots, strict=True)):
+        e = T_WB[i, :, :2, 2]
+        ate = float(np.sqrt(np.mean(np.sum((e - r.gt[:, :2]) ** 2, -1))))
+        ax.plot(r.gt[:, 0], r.gt[:, 1], "k-", lw=1.0, label="ground truth")
+        ax.plot(e[:, 0], e[:, 1], "-", color="tab:red", lw=1.0, label="GBP")
+        if len(lm):
+            ax.plot(lm[:, 0], lm[:, 1], "b^", ms=4, label="landmarks")
+        ax.set_title(f"robot {r.subject}: ATE {ate:.3f} m")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        if i == 0:
+            ax.set_ylabel("y [m]")
+            ax.legend(loc="best", fontsize=7)
+    fig.suptitle(
+        f"MR.CLAM, window {cfg['window']}, calib {'on' if cfg['calib'] else 'off'}, "
+        f"calib noise {'on' if cfg['calib_noise'] else 'off'}: "
+        f"RMSE ATE {res.final['T_WB']['ate_m']:.3f} m"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,106 @@
+"""The values of a schedule's fields: robot ids, percentages, durations, partition groups,
+layers. Each parser names ``where`` (the entry and field) in its :class:`FaultError`."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+from coordinator.runtime.faults.errors import FaultError
+
+LAYERS = ("kernel", "channel", "both")
+
+
+def is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def robot_list(v: Any, where: str, n: int, allow_all: bool = True) -> tuple[int, ...]:
+    """Robot ids (an id, a list, ``"1,2"``; ``all`` or nothing: every robot), sorted."""
+    if allow_all and (v is None or v == "all"):
+        return tuple(range(n))
+    if is_int(v):
+        v = [v]
+    elif isinstance(v, str):
+        try:
+            v = [int(x) for x in v.replace(" ", "").split(",") if x]
+        except ValueError:
+            raise FaultError(f"{where}: {v!r} is not a robot id, a list of ids or 'all'") from None
+    if not isinstance(v, list | tuple) or not v:
+        raise FaultError(f"{where}: {v!r} is not a robot id, a list of ids or 'all'")
+    out = []
+    for r in v:
+        if not is_int(r):
+            raise FaultError(f"{where}: {r!r} is not a robot id")
+        if not 0 <= r < n:
+            raise FaultError(f"{where}: robot {r} does not exist (robots 0..{n - 1})")
+        if r in out:
+            raise FaultError(f"{where}: robot {r} is named twice")
+        out.append(r)
+    return tuple(sorted(out))
+
+
+_MS = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(ms|s)?\s*$")
+
+
+def millis(v: Any, where: str) -> float:
+    """A duration >= 0 in milliseconds: a number, ``"50ms"`` or ``"0.05s"``."""
+    if isinstance(v, bool):
+        raise FaultError(f"{where}: {v!r} is not a duration in milliseconds")
+    if isinstance(v, int | float):
+        ms = float(v)
+    elif isinstance(v, str) and (m := _MS.match(v.strip())) is not None:
+        ms = float(m.group(1)) * (1000.0 if m.group(2) == "s" else 1.0)
+    elif isinstance(v, str) and v.strip().startswith("-"):
+        raise FaultError(f"{where}: must be >= 0, got {v!r}")
+    else:
+        raise FaultError(f"{where}: {v!r} is not a duration in milliseconds (e.g. 50 or '50ms')")
+    if not ms >= 0.0 or ms == float("inf"):
+        raise FaultError(f"{where}: must be a finite duration >= 0, got {v!r}")
+    return ms
+
+
+def percent(v: Any, where: str) -> float:
+    """A percentage 0..100 (a number or ``"25%"``) as a fraction."""
+    raw = v
+    if isinstance(v, str) and v.strip().endswith("%"):
+        v = v.strip()[:-1]
+    try:
+        if isinstance(v, bool):
+            raise ValueError
+        p = float(v)
+    except (TypeError, ValueError):
+        raise FaultError(f"{where}: {raw!r} is not a percentage (0-100)") from None
+    if not 0.0 <= p <= 100.0:
+        raise FaultError(f"{where}: must be a percentage in 0..100, got {raw!r}")
+    return p / 100.0
+
+
+def groups(v: Any, where: str, n: int) -> tuple[tuple[int, ...], ...]:
+    """Disjoint groups of robots: ``[[0, 1], [2, 3]]`` or ``"0,1|2,3"``."""
+    if isinstance(v, str):
+        try:
+            v = [[int(x) for x in g.split(",") if x.strip()] for g in v.split("|")]
+        except ValueError:
+            raise FaultError(f"{where}: cannot parse {v!r} (use e.g. '0,1,2|3,4')") from None
+    if not isinstance(v, list | tuple) or not v:
+        raise FaultError(f"{where}: {v!r} is not a list of groups of robots")
+    seen: set[int] = set()
+    out = []
+    for i, g in enumerate(v):
+        if not isinstance(g, list | tuple) or not g:
+            raise FaultError(f"{where}[{i}]: {g!r} is not a non-empty list of robots")
+        grp = robot_list(list(g), f"{where}[{i}]", n, allow_all=False)
+        dup = seen & set(grp)
+        if dup:
+            raise FaultError(f"{where}[{i}]: robot {min(dup)} is in two groups")
+        seen |= set(grp)
+        out.append(grp)
+    return tuple(out)
+
+
+def layer(v: Any, where: str) -> str:
+    """Where an impairment is made: ``kernel``, ``channel`` or ``both``."""
+    if v not in LAYERS:
+        raise FaultError(f"{where}: must be one of {', '.join(LAYERS)}, got {v!r}")
+    return v
