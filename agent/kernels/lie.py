@@ -14,7 +14,6 @@ import numpy as np
 from agent.kernels import jit
 from agent.kernels.linalg import lu_factor, lu_solve, mm
 
-
 # Taylor thresholds of agent.lie (tests/test_kernels.py checks they match).
 SO3_SMALL = 1e-5
 SO3_JRINV_SMALL = 1e-3

@@ -14,7 +14,6 @@ import numpy as np
 
 from agent.kernels import jit, jit_inline
 
-
 # Jitter of :func:`agent.gbp.gaussian.regularised` (numba freezes globals at compile time).
 JITTER = 1e-9  # relative, per diagonal element
 JITTER_ABS = 1e-12

@@ -7,7 +7,6 @@ import numpy as np
 
 from agent.kernels import jit
 
-
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 _G = np.uint64(0x9E3779B97F4A7C15)

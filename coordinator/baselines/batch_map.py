@@ -1,7 +1,8 @@
 """Centralised batch MAP by Levenberg-Marquardt over the factors of a :class:`FactorGraph`.
 
-The reference beside GBP for any graph the robots build, 3-D or planar (GTSAM's problem
-builder in :mod:`coordinator.baselines.lm` covers the simulated 3-D swarm only): every
+The reference beside GBP for any graph the robots build, 3-D or planar (GTSAM's LM in
+:mod:`coordinator.baselines.lm` solves the same graphs; tests/test_batch_map.py checks that
+both end at the same solution): every
 variable of the graph is unknown at once, and every factor enters with its own
 ``linearise`` (the residual ``r`` and the Jacobian ``J`` with respect to right-plus
 increments of its slots that GBP linearises, eq. 5) and information ``L``.

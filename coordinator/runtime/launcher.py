@@ -168,8 +168,9 @@ def run_emulator(
     """Run coordinator + N agent processes; returns the results (schema of ``swarm sim``).
 
     ``scenario``: what the coordinator plays (default: the simulated world of
-    ``cfg.world``), see :class:`coordinator.process.Coordinator`. ``faults``: a validated
-    schedule (:func:`coordinator.runtime.faults.load_schedule`), applied to the agent processes.
+    ``cfg.world``), see :class:`coordinator.runtime.coordinator.Coordinator`. ``faults``: a
+    validated schedule (:func:`coordinator.runtime.faults.load_schedule`), applied to the
+    agent processes.
     ``on_started(procs)`` is called once the agents are started; ``procs`` is the live
     list (a restarted agent replaces its slot's entry). ``journal``: give each agent a
     journal in ``out_dir/journal`` (default: when the schedule kills or restarts robots;

@@ -32,7 +32,7 @@ class MrclamConfig:
     duration: float | None = None  # seconds of data from t_start (None: all)
     t_start: float | None = None  # None: the first time every stream is defined
     window: int = 30
-    window_prior: str = "joint"  # joint | messages (agent.robot_planar.WINDOW_PRIORS)
+    window_prior: str = "joint"  # joint | messages (agent.window.WINDOW_PRIORS)
     calib: bool = True  # auto-calibration on (T_BS, t_BM are variables)
     calib_noise: bool = False  # perturb the sensor calibration the robots are given
     seed: int = 0
