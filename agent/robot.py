@@ -101,27 +101,19 @@ class Robot:
 
     # ---------------------------------------------------------------- sensing
     def sense(self, msg: P.Sense) -> None:
-        """Grow the graph with one step's measurements, then slide the window."""
+        """Grow the graph with one step's measurements, then slide the window. Every part of
+        the message is checked before the graph changes: a bad one raises ValueError naming
+        the field and the value, and leaves the robot as it was."""
         g, F, rid, t = self.graph, self.F, self.id, msg.step
-        if t != self.t + 1:
-            raise ValueError(f"robot {rid}: step {t} after step {self.t}")
-        if msg.odometry is None:
-            raise ValueError(f"robot {rid}: step {t} has no odometry")
-        Z = msg.odometry.T
-        if Z.shape != self.group.point_shape:
-            raise ValueError(f"odometry.T: shape {Z.shape}, robot {rid} is {self.group.name}")
+        obs, lms = self._check(msg)
         k_prev, k_wb = K.var_key(K.V_T_WB, rid, t - 1), K.var_key(K.V_T_WB, rid, t)
+        Z = msg.odometry.T  # type: ignore[union-attr]
         X = g.point(self.group, k_prev) @ Z
         g.add_variable(self.group, k_wb, X)
-        g.add_factor(
-            F.odometry,
-            K.factor_key(K.F_ODOMETRY, rid, t),
-            [k_prev, k_wb],
-            information(msg.odometry.sigma),
-            Z=Z,
-        )
+        L = information(msg.odometry.sigma)  # type: ignore[union-attr]
+        g.add_factor(F.odometry, K.factor_key(K.F_ODOMETRY, rid, t), [k_prev, k_wb], L, Z=Z)
         self.t = t
-        if msg.observations or msg.landmarks:
+        if obs or lms:
             k_ws = K.var_key(K.V_T_WS, rid, t)
             g.add_variable(self.group, k_ws, X @ self.T_BS())
             fk = K.factor_key(K.F_SENSOR_CALIB, rid, t)
@@ -131,25 +123,13 @@ class Robot:
                 g.add_factor(
                     F.sensor_calib_fixed, fk, [k_ws, k_wb], self.L_sensor, T_BS=self.T_BS()
                 )
-            for i, o in sorted(enumerate(msg.observations), key=lambda io: io[1].target):
-                ft = self._factor(F.observes, o.model, o.z, f"observations[{i}]")
-                g.add_factor(
-                    ft,
-                    K.factor_key(K.F_OBSERVATION, rid, t, o.target),
-                    [k_ws, K.var_key(K.V_T_WM, o.target, t)],
-                    information(o.sigma),
-                    z=o.z,
-                )
-            for i, lm in sorted(enumerate(msg.landmarks), key=lambda io: io[1].landmark):
-                ft = self._factor(F.landmark, lm.model, lm.z, f"landmarks[{i}]")
-                g.add_factor(
-                    ft,
-                    K.factor_key(K.F_LANDMARK, rid, t, lm.landmark),
-                    [k_ws],
-                    information(lm.sigma),
-                    z=lm.z,
-                    m=lm.xy,
-                )
+            for ft, o in obs:
+                fk = K.factor_key(K.F_OBSERVATION, rid, t, o.target)
+                peer = K.var_key(K.V_T_WM, o.target, t)
+                g.add_factor(ft, fk, [k_ws, peer], information(o.sigma), z=o.z)
+            for ft, lm in lms:
+                fk = K.factor_key(K.F_LANDMARK, rid, t, lm.landmark)
+                g.add_factor(ft, fk, [k_ws], information(lm.sigma), z=lm.z, m=lm.xy)
         if msg.observed_by:
             k_wm = K.var_key(K.V_T_WM, rid, t)
             t_bm = self.t_BM()
@@ -167,18 +147,40 @@ class Robot:
         if k is not None and not self.defer_slide:
             W.slide([self], k)
 
-    def _factor(self, make, name: str, z: np.ndarray, field: str):  # noqa: ANN001, ANN202
-        """The observation factor type of model ``name``, checking ``z`` against it; the
-        ValueError names ``field`` and the value."""
-        try:
-            ft = make(name)
-        except ValueError as e:
-            raise ValueError(f"{field}.model: {e}") from None
-        if z.shape != (ft.res_dim,):
-            raise ValueError(
-                f"{field}.z: {name} measures {ft.res_dim} values here, got shape {z.shape}"
-            )
-        return ft
+    def _check(self, msg: P.Sense) -> tuple[list, list]:
+        """The factor type of every observation and landmark of ``msg`` (sorted by target
+        and by landmark, the order they are added in); ValueError naming the field and the
+        value for a step out of order, a missing or mismatched odometry, an unknown model or
+        a measurement of the wrong size."""
+        rid, t = self.id, msg.step
+        if t != self.t + 1:
+            raise ValueError(f"step: robot {rid} expects step {self.t + 1}, got {t}")
+        if msg.odometry is None:
+            raise ValueError(f"odometry: robot {rid}: step {t} has none")
+        if msg.odometry.T.shape != self.group.point_shape:
+            shape = msg.odometry.T.shape
+            raise ValueError(f"odometry.T: shape {shape}, robot {rid} is {self.group.name}")
+
+        def factors(items, make, field: str, by) -> list:  # noqa: ANN001
+            out = []
+            for i, o in sorted(enumerate(items), key=lambda io: by(io[1])):
+                try:
+                    ft = make(o.model)
+                except ValueError as e:
+                    raise ValueError(f"{field}[{i}].model: {e}") from None
+                if o.z.shape != (ft.res_dim,):
+                    raise ValueError(
+                        f"{field}[{i}].z: {o.model} measures {ft.res_dim} values here, "
+                        f"got shape {o.z.shape}"
+                    )
+                out.append((ft, o))
+            return out
+
+        F = self.F
+        return (
+            factors(msg.observations, F.observes, "observations", lambda o: o.target),
+            factors(msg.landmarks, F.landmark, "landmarks", lambda o: o.landmark),
+        )
 
     # ---------------------------------------------------------------- window
     def slide_due(self) -> int | None:

@@ -58,7 +58,7 @@ INVOCATION: dict[str, Any] = {}  # git state when the invocation started (:func:
 FIELDS = {"T_WB": ("ate_m", "are_deg"), "T_BS": ("ate_m", "are_deg"), "t_BM": ("ate_m",)}
 #: Fields a run's config gained after runs in the cache were made, with the value those runs
 #: had: a cached config without them is the same config.
-LATER_FIELDS: dict[str, Any] = {"sensor": "range-bearing"}
+LATER_FIELDS: dict[str, Any] = {"sensor": "range-bearing", "window": None, "window_prior": "joint"}
 
 
 # ----------------------------------------------------------------------------- command line

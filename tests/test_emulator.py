@@ -27,10 +27,14 @@ from coordinator.world.simulated import WorldConfig
 
 
 def config(
-    n=6, steps=4, iters=6, dropout=0.0, loss=0.0, comm_range=None, seed=3, sensor="range-bearing"
-) -> RunConfig:
+    n=6, steps=4, iters=6, dropout=0.0, loss=0.0, comm_range=None, seed=3, sensor="range-bearing",
+    window=None, window_prior="joint",
+) -> RunConfig:  # fmt: skip
+    world = WorldConfig(
+        robots=n, steps=steps, seed=seed, sensor=sensor, window=window, window_prior=window_prior
+    )
     return RunConfig(
-        world=WorldConfig(robots=n, steps=steps, seed=seed, sensor=sensor),
+        world=world,
         gbp=GBPSettings(
             seed=seed, dropout_internal=dropout, dropout_external=dropout, iters_per_step=iters
         ),
@@ -48,31 +52,32 @@ def assert_same_estimates(ref, out: Path) -> None:
         assert np.max(np.abs(a - b)) < 1e-9
 
 
-@pytest.mark.parametrize(
-    "sensor,dropout,loss,comm_range,spawn",
-    [
-        ("range-bearing", 0.0, 0.0, None, "fork"),
-        ("range-bearing", 0.3, 0.0, None, "fork"),
-        ("range-bearing", 0.0, 0.5, None, "fork"),
-        ("range-bearing", 0.3, 0.5, 12.0, "fork"),
-        ("range-bearing", 0.3, 0.5, 12.0, "exec"),
-        ("range-only", 0.0, 0.0, None, "fork"),
-        ("range-only", 0.3, 0.5, 12.0, "fork"),
-    ],
-    ids=[
-        "plain",
-        "dropout30",
-        "loss50",
-        "dropout30-loss50-range12",
-        "exec-agents",
-        "range-only",
-        "range-only-dropout30-loss50-range12",
-    ],
-)
-def test_emulator_equals_in_process(tmp_path, sensor, dropout, loss, comm_range, spawn):
+CASES = {  # id: (sensor, dropout, loss, comm_range, spawn, window (prior))
+    "plain": ("range-bearing", 0.0, 0.0, None, "fork", None),
+    "dropout30": ("range-bearing", 0.3, 0.0, None, "fork", None),
+    "loss50": ("range-bearing", 0.0, 0.5, None, "fork", None),
+    "dropout30-loss50-range12": ("range-bearing", 0.3, 0.5, 12.0, "fork", None),
+    "exec-agents": ("range-bearing", 0.3, 0.5, 12.0, "exec", None),
+    "range-only": ("range-only", 0.0, 0.0, None, "fork", None),
+    "range-only-dropout30-loss50-range12": ("range-only", 0.3, 0.5, 12.0, "fork", None),
+    "window3-joint-dropout30": ("range-bearing", 0.3, 0.0, None, "fork", (3, "joint")),
+    "window3-messages-range12": ("range-bearing", 0.0, 0.0, 12.0, "fork", (3, "messages")),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_emulator_equals_in_process(tmp_path, case):
     """Forked agents (the default) and agents started as ``swarm-agent`` commands both
-    reproduce the in-process run, with either measurement model."""
-    cfg = config(dropout=dropout, loss=loss, comm_range=comm_range, sensor=sensor)
+    reproduce the in-process run, with either measurement model, and with the 3-D robots
+    sliding a window (6 steps, a window of 3: three slides; the robots stop being
+    neighbours once their last observation of each other has left the window)."""
+    sensor, dropout, loss, comm_range, spawn, window = CASES[case]
+    w, prior = window or (None, "joint")
+    steps = 6 if window else 4
+    cfg = config(
+        steps=steps, dropout=dropout, loss=loss, comm_range=comm_range, sensor=sensor,
+        window=w, window_prior=prior,
+    )  # fmt: skip
     ref = run_gbp(cfg)
     res = run_emulator(cfg, tmp_path, spawn=spawn)
     assert_same_estimates(ref.estimates, tmp_path)

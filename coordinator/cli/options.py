@@ -17,6 +17,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from agent.envsettings import source
 from agent.gbp.settings import GBPSettings
 from agent.measurements import MODELS
+from agent.window import WINDOW_PRIORS
 from coordinator.runs.config import RunConfig
 from coordinator.world.channel import ChannelConfig
 from coordinator.world.simulated import WorldConfig
@@ -59,6 +60,18 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         default="range-bearing",
         help="what a robot measures of a peer's marker (agent.measurements)",
     )
+    p.add_argument(
+        "--window",
+        type=int,
+        default=None,
+        help="each robot's sliding window in timesteps (default none: the whole run)",
+    )
+    p.add_argument(
+        "--window-prior",
+        choices=list(WINDOW_PRIORS),
+        default="joint",
+        help="what a timestep leaving the window leaves (agent.window)",
+    )
     p.add_argument("--out", type=Path, default=None)
 
 
@@ -72,6 +85,7 @@ def config_from_args(a: argparse.Namespace, solver: str = "gbp") -> RunConfig:
         ("--comm-loss", a.comm_loss, 0.0 <= a.comm_loss <= 1.0),
         ("--comm-range", a.comm_range, a.comm_range is None or a.comm_range >= 0.0),
         ("--lambda-max", a.lambda_max, a.lambda_max > 0.0),
+        ("--window", a.window, a.window is None or a.window >= 2),
     ]
     env = getattr(a, "env_sources", None)
     for name, value, ok in checks:
@@ -88,7 +102,13 @@ def config_from_args(a: argparse.Namespace, solver: str = "gbp") -> RunConfig:
     gbp = gbp_settings(a, calib=a.calib, lambda_max=None if a.paper_lambda else a.lambda_max)
     return RunConfig(
         world=WorldConfig(
-            robots=a.robots, steps=a.steps, seed=a.seed, outliers=a.outliers, sensor=a.sensor
+            robots=a.robots,
+            steps=a.steps,
+            seed=a.seed,
+            outliers=a.outliers,
+            sensor=a.sensor,
+            window=a.window,
+            window_prior=a.window_prior,
         ),
         gbp=gbp,
         channel=ChannelConfig(

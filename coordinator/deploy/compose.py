@@ -234,6 +234,7 @@ def swarm_env(a: argparse.Namespace, run: str, faults_in_container: str | None) 
         "SWARM_PAPER_LAMBDA": b(a.paper_lambda),
         "SWARM_COMM_LOSS": repr(a.comm_loss),
         "SWARM_SENSOR": a.sensor,
+        "SWARM_WINDOW_PRIOR": a.window_prior,
         "SWARM_RUN_MODE": a.mode,
         "SWARM_RATE": repr(a.rate),
         "SWARM_JOIN_TIMEOUT": repr(a.join_timeout),
@@ -241,6 +242,8 @@ def swarm_env(a: argparse.Namespace, run: str, faults_in_container: str | None) 
     }
     if a.comm_range is not None:
         env["SWARM_COMM_RANGE"] = repr(a.comm_range)
+    if a.window is not None:
+        env["SWARM_WINDOW"] = str(a.window)
     if a.partitions:
         env["SWARM_PARTITIONS"] = a.partitions
     if faults_in_container:

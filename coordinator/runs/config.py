@@ -28,6 +28,8 @@ class RunConfig:
             "seed": w.seed,
             "outliers": w.outliers,
             "sensor": w.sensor,
+            "window": w.window,
+            "window_prior": w.window_prior,
             "solver": self.solver,
             "mode": self.mode,
             "rate_hz": self.rate_hz,

@@ -172,7 +172,11 @@ def run_gbp(
     t0 = time.perf_counter()
     swarm = Swarm.of(World(cfg.world), cfg.gbp)
     sched = S.Schedule(
-        cfg.world.steps, cfg.gbp.iters_per_step, batch=batch, batch_iters=batch_iters
+        cfg.world.steps,
+        cfg.gbp.iters_per_step,
+        window=cfg.world.window,
+        batch=batch,
+        batch_iters=batch_iters,
     )
     channel = Channel(cfg.channel)
     history, c = run_schedule(swarm, sched, channel, progress, on_iteration)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import protocol as P
+from agent import window
 from agent.lie import SE3, SO3
 from agent.measurements import RANGE_BEARING, model
 from coordinator.world.scenario import Estimates, dead_reckoning
@@ -61,6 +62,8 @@ class WorldConfig:
     extrinsic_t_m: float = 0.2  # ground-truth extrinsic translations ~ U(-x, x) per axis
     same_extrinsics: bool = False  # all robots share one ground-truth extrinsic (Fig. 2)
     sensor: str = "range-bearing"  # the measurement model of inter-robot observations
+    window: int | None = None  # the robots' sliding window, in timesteps (None: none)
+    window_prior: str = "joint"  # what a timestep leaving it leaves (agent.window)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
 
     def __post_init__(self) -> None:
@@ -73,6 +76,7 @@ class WorldConfig:
         if self.max_observed < 0:
             raise ValueError(f"max_observed must be >= 0, got {self.max_observed}")
         model(self.sensor)  # ValueError naming the model and the known ones
+        window.check(self.window, self.window_prior)
 
 
 def euler_zyx(a: np.ndarray) -> np.ndarray:
@@ -93,11 +97,9 @@ class World:
     function of its config. It implements :class:`coordinator.world.scenario.Scenario`.
     """
 
-    window: int | None = None
-    window_prior = "joint"
-
     def __init__(self, cfg: WorldConfig) -> None:
         self.cfg = cfg
+        self.window, self.window_prior = cfg.window, cfg.window_prior
         n = cfg.robots
         nz = cfg.noise
         rng = np.random.default_rng(cfg.seed)
