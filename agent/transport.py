@@ -19,7 +19,7 @@ import protocol as P
 from agent.exchange import Block, Rows
 from agent.gbp.keys import uniform
 
-LOSS_TAG = 0x10551  # the channel model's tag (coordinator.channel uses the same)
+LOSS_TAG = 0x10551  # the channel model's tag (coordinator.world.channel uses the same)
 DELAY_TAG = 0xDE1A7  # per-batch jitter draws
 
 

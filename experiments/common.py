@@ -38,7 +38,6 @@ from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
     Progress,
-    TaskID,
     TextColumn,
     TimeElapsedColumn,
     TimeRemainingColumn,
@@ -56,21 +55,31 @@ VARS = ("T_WB", "T_BS", "t_BM")
 RUNS_USED: dict[str, float] = {}  # run directory -> wall time [s] of each run an invocation used
 INVOCATION: dict[str, Any] = {}  # git state when the invocation started (:func:`start`)
 FIELDS = {"T_WB": ("ate_m", "are_deg"), "T_BS": ("ate_m", "are_deg"), "t_BM": ("ate_m",)}
+METRICS = [(var, f) for var, fields in FIELDS.items() for f in fields]  # the table columns
+PANELS = [(var, "ate_m") for var in VARS]  # the figure rows
+LABELS = {(v, f): f"{v} {'ATE [m]' if f == 'ate_m' else 'ARE [deg]'}" for v, f in METRICS}
 #: Fields a run's config gained after runs in the cache were made, with the value those runs
 #: had: a cached config without them is the same config.
 LATER_FIELDS: dict[str, Any] = {"sensor": "range-bearing", "window": None, "window_prior": "joint"}
 
 
 # ----------------------------------------------------------------------------- command line
-def parser(name: str, doc: str | None, backend: bool = True) -> argparse.ArgumentParser:
+def parser(
+    name: str,
+    doc: str | None,
+    backend: bool = True,
+    seeds: bool = True,
+    quick: str = "small configuration (minutes)",
+) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=f"python -m experiments.{name}",
         description=(doc or "").strip().splitlines()[0] if doc else None,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--quick", action="store_true", help="small configuration (minutes)")
+    p.add_argument("--quick", action="store_true", help=quick)
     p.add_argument("--out", type=Path, default=None, help=f"output folder (default {DEFAULT_OUT})")
-    p.add_argument("--seeds", type=int, default=None, help="number of seeds (0..N-1)")
+    if seeds:
+        p.add_argument("--seeds", type=int, default=None, help="number of seeds (0..N-1)")
     if backend:
         p.add_argument(
             "--backend",
@@ -178,37 +187,27 @@ class Bar:
             console=self.console,
             transient=False,
         )
-        self.title = title
-        self.total = total_runs
-        self._runs: TaskID | None = None
-        self._it: TaskID | None = None
+        self._runs = self.p.add_task(title, total=total_runs)
+        self._it = self.p.add_task("", total=1, visible=False)
 
     def __enter__(self) -> Bar:
         self.p.__enter__()
-        self._runs = self.p.add_task(self.title, total=self.total)
-        self._it = self.p.add_task("", total=1, visible=False)
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.p.__exit__(*exc)
 
     def start(self, label: str) -> None:
-        assert self._it is not None
         self.p.update(self._it, description=label, completed=0, total=1, visible=True)
 
     def iteration(self, done: int, total: int) -> None:
-        assert self._it is not None
         self.p.update(self._it, completed=done, total=max(total, 1))
 
     def emulator(self, what: str, done: int, total: int) -> None:
         self.iteration(done, total)
 
-    def done(self, cached: bool = False) -> None:
-        assert self._runs is not None
+    def done(self) -> None:
         self.p.advance(self._runs)
-
-    def log(self, msg: str) -> None:
-        self.console.log(msg)
 
 
 # ----------------------------------------------------------------------------- runs + cache

@@ -1,6 +1,6 @@
 """The dense prior a sliding window leaves on what stays: one factor over several variables.
 
-When a robot's oldest timestep leaves its window, :mod:`agent.gbp.local_marginal`
+When a robot's oldest timestep leaves its window, :mod:`agent.window.joint`
 eliminates it from the robot's own factors (a Schur complement, as a fixed-lag smoother
 does) and the result is a Gaussian on the robot's remaining variables that those factors
 touched, its *blanket*: the next pose ``T_WB[k+1]`` and the extrinsics ``T_BS``, ``t_BM``.

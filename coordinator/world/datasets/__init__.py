@@ -1,1 +1,1 @@
-"""Loaders for real-world datasets (UTIAS MR.CLAM, :mod:`coordinator.datasets.mrclam`)."""
+"""Loaders for real-world datasets (UTIAS MR.CLAM, :mod:`coordinator.world.datasets.mrclam`)."""
