@@ -20,10 +20,10 @@ import numpy as np
 
 import protocol as P
 from agent.exchange import incoming, neighbours, outgoing
-from agent.gbp.settings import GBPSettings
 from agent.robot import Robot
 from agent.transport import Inbox
-from coordinator.world.simulated import World, WorldConfig
+from coordinator.world.simulated import World
+from experiments.common import make_config
 
 PARTS = ("gbp", "outgoing", "encode", "decode", "incoming")
 
@@ -36,9 +36,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--window", type=int, default=5, help="steps at the end that are timed")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
-    world = World(WorldConfig(robots=a.robots, steps=a.steps, seed=a.seed))
-    s = GBPSettings(seed=a.seed, iters_per_step=a.iters)
-    robots = [Robot(i, prior, s) for i, prior in enumerate(world.priors)]
+    cfg = make_config(a.robots, a.steps, a.seed, a.iters)
+    world = World(cfg.world)
+    robots = [Robot(i, prior, cfg.gbp) for i, prior in enumerate(world.priors)]
     inboxes = [Inbox() for _ in robots]
     times: dict[str, list[float]] = defaultdict(list)
     counts: list[int] = []

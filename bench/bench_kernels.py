@@ -22,6 +22,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -62,98 +63,41 @@ def spd(rng: np.random.Generator, n: int, D: int) -> np.ndarray:
 def cases(n: int, rng: np.random.Generator) -> list[tuple[str, Callable, Callable]]:
     """(name, numpy reference, kernel) closures on batches of n."""
     out = []
+
+    def case(name: str, ref: Callable, kernel: Callable, *args: object) -> None:
+        out.append((name, partial(ref, *args), partial(kernel, *args)))
+
     for D, k in ((12, 6), (18, 6), (9, 3)):
-        lam, eta = spd(rng, n, D), rng.normal(size=(n, D))
-        keep, rest = slice(0, k), np.r_[k:D]
-        out.append(
-            (
-                f"marginal D={D} keep={k}",
-                lambda lam=lam, eta=eta, keep=keep, rest=rest: g.marginal_numpy(
-                    lam, eta, keep, rest
-                ),
-                lambda lam=lam, eta=eta, keep=keep, rest=rest: g.marginal(lam, eta, keep, rest),
-            )
-        )
+        args = (spd(rng, n, D), rng.normal(size=(n, D)), slice(0, k), np.r_[k:D])
+        case(f"marginal D={D} keep={k}", g.marginal_numpy, g.marginal, *args)
     for D in (6, 3):
-        lam, eta = spd(rng, n, D), rng.normal(size=(n, D))
-        out.append(
-            (
-                f"solve D={D}",
-                lambda lam=lam, eta=eta: g.solve_numpy(lam, eta),
-                lambda lam=lam, eta=eta: g.solve(lam, eta),
-            )
-        )
+        case(f"solve D={D}", g.solve_numpy, g.solve, spd(rng, n, D), rng.normal(size=(n, D)))
     P = SE3.random(rng, (n,))
     X = P @ SE3.exp(rng.normal(size=(n, 6)) * 0.3)
     lam6, eta6 = spd(rng, n, 6), rng.normal(size=(n, 6))
-    out.append(
-        (
-            "transport SE3",
-            lambda: g.transport_numpy(SE3, P, eta6, lam6, X),
-            lambda: g.transport(SE3, P, eta6, lam6, X),
-        )
-    )
+    case("transport SE3", g.transport_numpy, g.transport, SE3, P, eta6, lam6, X)
     p3, x3 = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
     lam3, eta3 = spd(rng, n, 3), rng.normal(size=(n, 3))
-    out.append(
-        (
-            "transport R3",
-            lambda: g.transport_numpy(R3, p3, eta3, lam3, x3),
-            lambda: g.transport(R3, p3, eta3, lam3, x3),
-        )
-    )
+    case("transport R3", g.transport_numpy, g.transport, R3, p3, eta3, lam3, x3)
     d = rng.normal(size=(n, 6)) * 0.1
-    B = SE3.jr_inv(d)
-    out.append(
-        (
-            "transport_by_step SE3",
-            lambda: g.transport_by_step_numpy(SE3, eta6, lam6, B, d),
-            lambda: g.transport_by_step(SE3, eta6, lam6, B, d),
-        )
-    )
+    step = (SE3, eta6, lam6, SE3.jr_inv(d), d)
+    case("transport_by_step SE3", g.transport_by_step_numpy, g.transport_by_step, *step)
     for dims, m in (((6, 6), 6), ((6, 6, 6), 6), ((6, 3), 3)):
         offs = np.cumsum((0,) + dims)
         D = int(offs[-1])
         J, L, Lr = rng.normal(size=(n, m, D)), spd(rng, n, m), rng.normal(size=(n, m))
-        w, lm = np.ones(n), np.full(n, 10.0)
         il = [spd(rng, n, q) for q in dims]
         ie = [rng.normal(size=(n, q)) for q in dims]
-        lj, ej = g.factor_joint_numpy(J, L, Lr, w, lm, il, ie, offs)
-        out.append(
-            (
-                f"factor_joint {dims} m={m}",
-                lambda J=J, L=L, Lr=Lr, w=w, lm=lm, il=il, ie=ie, offs=offs: g.factor_joint_numpy(
-                    J, L, Lr, w, lm, il, ie, offs
-                ),
-                lambda J=J, L=L, Lr=Lr, w=w, lm=lm, il=il, ie=ie, offs=offs: g.factor_joint(
-                    J, L, Lr, w, lm, il, ie, offs
-                ),
-            )
-        )
-        out.append(
-            (
-                f"factor_messages {dims}",
-                lambda lj=lj, ej=ej, il=il, ie=ie, offs=offs: g.factor_messages_numpy(
-                    lj, ej, il, ie, offs
-                ),
-                lambda lj=lj, ej=ej, il=il, ie=ie, offs=offs: g.factor_messages(
-                    lj, ej, il, ie, offs
-                ),
-            )
-        )
+        joint = (J, L, Lr, np.ones(n), np.full(n, 10.0), il, ie, offs)
+        case(f"factor_joint {dims} m={m}", g.factor_joint_numpy, g.factor_joint, *joint)
+        msgs = (*g.factor_joint_numpy(*joint), il, ie, offs)
+        case(f"factor_messages {dims}", g.factor_messages_numpy, g.factor_messages, *msgs)
     # the groups' numpy paths (SE3.jr_inv, minus and plus run the kernels on batches)
     a = SE3.minus(X, P)
     out.append(("SE3.jr_inv", lambda: SE3._jr_inv(a), lambda: KL.jr_inv(6, a)))
     out.append(("SE3.minus", lambda: SE3.log(SE3.inverse(P) @ X), lambda: KL.minus(6, X, P)))
     out.append(("SE3.plus", lambda: P @ SE3.exp(a), lambda: KL.plus(P, a)))
-    ek = rng.integers(0, 2**62, n)
-    out.append(
-        (
-            "keys.uniform",
-            lambda: keys.uniform(0, ek, 1, 7, 3),
-            lambda: KR.uniform(0, ek, 1, 7, 3),
-        )
-    )
+    case("keys.uniform", keys.uniform, KR.uniform, 0, rng.integers(0, 2**62, n), 1, 7, 3)
     return out
 
 

@@ -18,12 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.gbp.settings import GBPSettings
-from coordinator.runs.config import RunConfig
 from coordinator.runs.inproc import run_gbp
 from coordinator.runtime.launcher import run_emulator
-from coordinator.world.channel import ChannelConfig
-from coordinator.world.simulated import WorldConfig
+from experiments.common import make_config
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -40,11 +37,7 @@ def main(argv: list[str] | None = None) -> None:
         help="time the in-process run again after the emulator",
     )
     a = p.parse_args(argv)
-    cfg = RunConfig(
-        world=WorldConfig(robots=a.robots, steps=a.steps, seed=a.seed),
-        gbp=GBPSettings(seed=a.seed, iters_per_step=a.iters),
-        channel=ChannelConfig(seed=a.seed),
-    )
+    cfg = make_config(a.robots, a.steps, a.seed, a.iters)  # swarm sim's defaults
     t0 = time.perf_counter()
     sim = run_gbp(cfg)
     t_sim = time.perf_counter() - t0

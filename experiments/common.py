@@ -7,12 +7,13 @@
   or through the Zenoh emulator via :func:`coordinator.runtime.launcher.run_emulator`) and keep its
   ``results.json`` (the results schema of :mod:`coordinator.runs.result`) in a directory named
   after the configuration; an interrupted sweep resumes from what is there. A cached run is
-  reused only if its stored ``config`` equals the requested one;
+  reused only if its stored ``config`` equals the requested one (:func:`cached_json`, which
+  also keeps any other computation, such as Fig. 4's block Gauss-Seidel runs);
 - aggregation over seeds: :func:`mean_std` (sample standard deviation, ``ddof = 1``; 0 for
   one seed) and :func:`aggregate` on the schema's metrics ``M``;
 - outputs: :func:`write_outputs` writes ``NAME.md`` and ``NAME.json`` (numbers, checks, the
   command line, the git commit) next to the PNGs, :func:`finish` also prints the page;
-  :func:`md_table` and :func:`pm` format;
+  :func:`md_table`, :func:`pm` and :func:`metric_cells` format;
 - plots: :func:`plt` (matplotlib on the Agg backend) and :func:`band` (mean with a +-std band);
 - progress: :class:`Bar`, a rich progress bar with one line for the sweep and one for the
   iterations of the run in progress.
@@ -77,7 +78,9 @@ def parser(
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--quick", action="store_true", help=quick)
-    p.add_argument("--out", type=Path, default=None, help=f"output folder (default {DEFAULT_OUT})")
+    p.add_argument(
+        "--out", type=Path, default=None, help=f"default {DEFAULT_OUT}[/quick with --quick]"
+    )
     if seeds:
         p.add_argument("--seeds", type=int, default=None, help="number of seeds (0..N-1)")
     if backend:
@@ -177,14 +180,13 @@ class Bar:
     """Two progress lines: the sweep (runs done / planned) and the current run."""
 
     def __init__(self, total_runs: int, title: str, console: Console | None = None) -> None:
-        self.console = console or Console(stderr=True)
         self.p = Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
             MofNCompleteColumn(),
             TimeElapsedColumn(),
             TimeRemainingColumn(),
-            console=self.console,
+            console=console or Console(stderr=True),
             transient=False,
         )
         self._runs = self.p.add_task(title, total=total_runs)
@@ -234,17 +236,6 @@ def start() -> float:
     return time.time()
 
 
-def _count(res: dict[str, Any], path: Path) -> dict[str, Any]:
-    """Notes a run in :data:`RUNS_USED`, keyed by its directory: a run that serves two rows
-    (Fig. 5's outlier-free run is also its unlimited radius) costs its wall time once."""
-    RUNS_USED[str(path)] = float(res.get("wall_s") or 0.0)
-    return res
-
-
-def _save_estimates(path: Path, est: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
-    np.savez_compressed(path / "estimates.npz", T_WB=est[0], T_BS=est[1], t_BM=est[2])
-
-
 def load_estimates(path: Path) -> dict[str, np.ndarray]:
     z = np.load(path / "estimates.npz")
     return {k: z[k] for k in z.files}
@@ -267,6 +258,32 @@ def run_key(cfg: RunConfig, kind: str) -> str:
     return "_".join(parts)
 
 
+def cached_json(
+    path: Path,
+    config: dict[str, Any],
+    fn: Callable[[], dict[str, Any]],
+    bar: Bar | None = None,
+    label: str | None = None,
+    reuse: bool = True,
+) -> dict[str, Any]:
+    """One cached computation, in ``path/results.json``: the stored results if their
+    ``config`` equals ``config`` (and ``reuse``), else ``fn()`` (a JSON-able dict holding
+    that ``config``), stored. Shown on ``bar`` as ``label`` (default: the directory name)
+    and noted in :data:`RUNS_USED`, keyed by the directory: a run that serves two rows
+    (Fig. 5's outlier-free run is also its unlimited radius) costs its wall time once."""
+    if bar is not None:
+        bar.start(label or path.name)
+    res = _load(path, config) if reuse else None
+    if res is None:
+        path.mkdir(parents=True, exist_ok=True)
+        res = fn()
+        write_json(path / "results.json", res)
+    if bar is not None:
+        bar.done()
+    RUNS_USED[str(path)] = float(res.get("wall_s") or 0.0)
+    return res
+
+
 def gbp_run(
     cfg: RunConfig,
     runs_dir: Path,
@@ -285,56 +302,44 @@ def gbp_run(
     the whole graph from the start (in process only). ``per_iteration``: the results gain
     ``"per_iteration"``, the metrics after every iteration (index 0: the initial guess);
     in process only."""
-    key = run_key(cfg, "gbp")
+    key, want = run_key(cfg, "gbp"), cfg.to_dict()
     if batch:
         key += f"_batch{batch_iters}"
+        want |= {"schedule": "batch", "batch_iters": batch_iters}
     if backend != "inproc":
         if batch or per_iteration:
             raise ValueError("batch and per-iteration runs need the in-process backend")
         key += f"_{backend}"
+        want |= {"backend": backend}
     path = runs_dir / key
     code = code_state()
-    want = cfg.to_dict()
-    if batch:
-        want = want | {"schedule": "batch", "batch_iters": batch_iters}
-    if backend == "zenoh":
-        want = want | {"backend": "zenoh"}
-    if bar is not None:
-        bar.start(label or key)
-    res = _load(path, want)
-    if res is not None and (not estimates or (path / "estimates.npz").exists()):
-        if bar is not None:
-            bar.done(cached=True)
-        return _count(res, path), path
-    path.mkdir(parents=True, exist_ok=True)
-    hist: list[dict[str, Any]] = []
-    if backend == "zenoh":
-        from coordinator.runtime.launcher import run_emulator
 
-        run = run_emulator(cfg, path / "emulator", progress=bar.emulator if bar else None)
-        run.traffic["pairs_ever_in_range"] = pairs_ever_in_range(cfg.world, cfg.channel.comm_range)
-    else:
-        from coordinator.runs.inproc import run_gbp
+    def run() -> dict[str, Any]:
+        hist: list[dict[str, Any]] = []
+        if backend == "zenoh":
+            from coordinator.runtime.launcher import run_emulator
 
-        cb = (lambda info: hist.append(info.metrics())) if per_iteration else None
-        run = run_gbp(
-            cfg,
-            progress=bar.iteration if bar else None,
-            on_iteration=cb,
-            batch=batch,
-            batch_iters=batch_iters,
-        )
-    res = run.to_json()
-    if per_iteration:
-        res["per_iteration"] = [res["initial"], *hist]
-    if estimates:
-        assert run.estimates is not None, "a robot reported no estimates"
-        _save_estimates(path, run.estimates)
-    res["git"] = code
-    write_json(path / "results.json", res)
-    if bar is not None:
-        bar.done()
-    return _count(res, path), path
+            out = run_emulator(cfg, path / "emulator", progress=bar.emulator if bar else None)
+            out.traffic["pairs_ever_in_range"] = pairs_ever_in_range(
+                cfg.world, cfg.channel.comm_range
+            )
+        else:
+            from coordinator.runs.inproc import run_gbp
+
+            cb = (lambda info: hist.append(info.metrics())) if per_iteration else None
+            progress = bar.iteration if bar else None
+            out = run_gbp(cfg, progress, on_iteration=cb, batch=batch, batch_iters=batch_iters)
+        res = out.to_json()
+        if per_iteration:
+            res["per_iteration"] = [res["initial"], *hist]
+        if estimates:
+            assert out.estimates is not None, "a robot reported no estimates"
+            T_WB, T_BS, t_BM = out.estimates
+            np.savez_compressed(path / "estimates.npz", T_WB=T_WB, T_BS=T_BS, t_BM=t_BM)
+        return res | {"git": code}
+
+    have = not estimates or (path / "estimates.npz").exists()
+    return cached_json(path, want, run, bar, label, have), path
 
 
 def lm_run(
@@ -346,15 +351,7 @@ def lm_run(
     path = runs_dir / run_key(cfg, "lm")
     code = code_state()
     want = replace(cfg, solver="lm").to_dict()
-    if bar is not None:
-        bar.start(label or path.name)
-    res = _load(path, want)
-    if res is None:
-        res = run_lm(cfg).to_json() | {"git": code}
-        write_json(path / "results.json", res)
-    if bar is not None:
-        bar.done()
-    return _count(res, path), path
+    return cached_json(path, want, lambda: run_lm(cfg).to_json() | {"git": code}, bar, label), path
 
 
 def add_jobs_option(p: argparse.ArgumentParser) -> None:
@@ -391,17 +388,6 @@ def prefetch(calls: Sequence[tuple[Callable[..., Any], tuple, dict]], jobs: int,
             bar.iteration(i, len(calls))
 
 
-def cached_json(path: Path, config: dict[str, Any], fn: Callable[[], dict[str, Any]]) -> dict:
-    """Any other cached computation: ``fn()`` returns a JSON-able dict, stored with
-    ``config`` in ``path/results.json`` and reused while ``config`` is unchanged."""
-    res = _load(path, config)
-    if res is None:
-        res = fn() | {"config": config}
-        path.mkdir(parents=True, exist_ok=True)
-        (path / "results.json").write_text(json.dumps(res, indent=1))
-    return _count(res, path)
-
-
 # ----------------------------------------------------------------------------- aggregation
 def mean_std(values: Iterable[float]) -> tuple[float, float]:
     v = np.asarray(list(values), dtype=np.float64)
@@ -413,13 +399,10 @@ def mean_std(values: Iterable[float]) -> tuple[float, float]:
 def aggregate(ms: Sequence[dict[str, dict[str, float]]]) -> dict[str, dict[str, dict[str, float]]]:
     """Mean and std over seeds of metrics ``M``: ``{var: {field: {"mean", "std", "n"}}}``."""
     out: dict[str, dict[str, dict[str, float]]] = {}
-    for var, fields in FIELDS.items():
-        if not all(var in m for m in ms):
-            continue
-        out[var] = {}
-        for f in fields:
+    for var, f in METRICS:
+        if all(var in m for m in ms):
             mu, sd = mean_std(m[var][f] for m in ms)
-            out[var][f] = {"mean": mu, "std": sd, "n": len(ms)}
+            out.setdefault(var, {})[f] = {"mean": mu, "std": sd, "n": len(ms)}
     return out
 
 
@@ -441,6 +424,11 @@ def pm(m: dict[str, float] | None, digits: int = 3) -> str:
     return f"{m['mean']:.{digits}f}"
 
 
+def metric_cells(a: dict[str, dict[str, dict[str, float]]], digits: int = 4) -> list[str]:
+    """:func:`pm` of every metric of an :func:`aggregate`, in the order of :data:`LABELS`."""
+    return [pm(a[v][f], digits) for v, f in METRICS]
+
+
 def md_table(headers: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
     lines = ["| " + " | ".join(map(str, headers)) + " |", "|" + "---|" * len(headers)]
     lines += ["| " + " | ".join(map(str, r)) + " |" for r in rows]
@@ -457,13 +445,6 @@ class Check:
         return {"name": self.name, "ok": bool(self.ok), "detail": self.detail}
 
 
-def checks_md(checks: Sequence[Check]) -> str:
-    return md_table(
-        ["check", "holds", "measured"],
-        [(c.name, "yes" if c.ok else "**no**", c.detail) for c in checks],
-    )
-
-
 def write_outputs(
     out: Path,
     stem: str,
@@ -478,31 +459,20 @@ def write_outputs(
     out.mkdir(parents=True, exist_ok=True)
     git = INVOCATION.get("git") or git_state()
     wall = None if started is None else time.time() - started
-    head = [
-        f"# {title}",
-        "",
-        "Produced by",
-        "",
-        "```",
-        command,
-        "```",
-        "",
-        f"git {git['commit']}{' (with uncommitted changes)' if git['dirty'] else ''}; "
-        + time.strftime("%Y-%m-%d %H:%M:%S")
-        + (
-            f"; wall time of this invocation {wall:.0f} s (cached runs are not re-run)"
-            if wall
-            else ""
-        ),
-        "",
-        f"{len(RUNS_USED)} runs, {sum(RUNS_USED.values()):.0f} s of run wall time in total (what "
-        "this command costs without its cache; each run timed on the machine that ran it).",
-        "",
-        "",
-    ]
-    md = "\n".join(head) + body_md.rstrip() + "\n"
+    stamp = f"git {git['commit']}{' (with uncommitted changes)' if git['dirty'] else ''}; "
+    stamp += time.strftime("%Y-%m-%d %H:%M:%S")
+    if wall:
+        stamp += f"; wall time of this invocation {wall:.0f} s (cached runs are not re-run)"
+    md = (
+        f"# {title}\n\nProduced by\n\n```\n{command}\n```\n\n{stamp}\n\n{len(RUNS_USED)} runs, "
+        f"{sum(RUNS_USED.values()):.0f} s of run wall time in total (what this command costs "
+        "without its cache; each run timed on the machine that ran it).\n\n"
+        + body_md.rstrip()
+        + "\n"
+    )
     if checks:
-        md += "\n## Checks\n\n" + checks_md(checks) + "\n"
+        cells = [(c.name, "yes" if c.ok else "**no**", c.detail) for c in checks]
+        md += "\n## Checks\n\n" + md_table(["check", "holds", "measured"], cells) + "\n"
     pmd = out / f"{stem}.md"
     pmd.write_text(md)
     pj = out / f"{stem}.json"
@@ -550,12 +520,3 @@ def band(ax, x: np.ndarray, ys: np.ndarray, label: str, **kw: Any) -> None:  # n
     if len(ys) > 1:
         sd = ys.std(0, ddof=1)
         ax.fill_between(x, mu - sd, mu + sd, color=line.get_color(), alpha=0.2, linewidth=0)
-
-
-LABELS = {
-    ("T_WB", "ate_m"): "T_WB ATE [m]",
-    ("T_WB", "are_deg"): "T_WB ARE [deg]",
-    ("T_BS", "ate_m"): "T_BS ATE [m]",
-    ("T_BS", "are_deg"): "T_BS ARE [deg]",
-    ("t_BM", "ate_m"): "t_BM ATE [m]",
-}

@@ -102,17 +102,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     before_S = np.stack([p.sensor_calib for p in world.priors])
     before_M = np.stack([p.marker_calib for p in world.priors])
     after_S, after_M = est["T_BS"], est["t_BM"]
-    pts = np.concatenate(
-        [
-            before_S[:, :3, 3],
-            before_M,
-            after_S[:, :3, 3],
-            after_M,
-            [gt_M],
-            [gt_S[:3, 3]],
-            [[0.0, 0.0, 0.0]],
-        ]
-    )
+    fixed = [gt_M, gt_S[:3, 3], np.zeros(3)]  # the ground truth and the body frame's origin
+    pts = np.concatenate([before_S[:, :3, 3], before_M, after_S[:, :3, 3], after_M, fixed])
     c = 0.5 * (pts.min(0) + pts.max(0))
     half = 0.55 * float((pts.max(0) - pts.min(0)).max()) + 0.03
     lim = (c - half, c + half)
@@ -133,26 +124,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     fig.savefig(out / f"{NAME}.png", dpi=130)
     plt.close(fig)
     b, a = spread(before_S, before_M, gt_S, gt_M), spread(after_S, after_M, gt_S, gt_M)
+    cols = [("T_BS", "ate_m", 4), ("T_BS", "are_deg", 3), ("t_BM", "ate_m", 4)]
     rows = [
-        [
-            "before (factory)",
-            f"{b['T_BS']['ate_m']:.4f}",
-            f"{b['T_BS']['are_deg']:.3f}",
-            f"{b['t_BM']['ate_m']:.4f}",
-        ],
-        [
-            "after GBP",
-            f"{a['T_BS']['ate_m']:.4f}",
-            f"{a['T_BS']['are_deg']:.3f}",
-            f"{a['t_BM']['ate_m']:.4f}",
-        ],
+        [name, *[f"{m[v][f]:.{digits}f}" for v, f, digits in cols]]
+        for name, m in (("before (factory)", b), ("after GBP", a))
     ]
     chk = [
         C.Check(
             "calibration error falls (T_BS ATE, ARE; t_BM ATE)",
-            a["T_BS"]["ate_m"] < b["T_BS"]["ate_m"]
-            and a["T_BS"]["are_deg"] < b["T_BS"]["are_deg"]
-            and a["t_BM"]["ate_m"] < b["t_BM"]["ate_m"],
+            all(a[v][f] < b[v][f] for v, f, _ in cols),
             f"T_BS {b['T_BS']['ate_m']:.4f} -> {a['T_BS']['ate_m']:.4f} m, "
             f"{b['T_BS']['are_deg']:.2f} -> {a['T_BS']['are_deg']:.2f} deg; "
             f"t_BM {b['t_BM']['ate_m']:.4f} -> {a['t_BM']['ate_m']:.4f} m",

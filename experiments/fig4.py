@@ -21,6 +21,7 @@ In process only (the emulator has no batch schedule). Runs are cached under OUT/
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -52,16 +53,6 @@ QUICK = {
     "steps_right": 20,
     "iters_right": 100,
 }
-PANELS = (("T_WB", "ate_m"), ("T_BS", "ate_m"), ("t_BM", "ate_m"))
-LABELS = {
-    "gbp": "GBP",
-    "gs": "GS",
-    "sor": "SOR",
-    "gs_lin": "GS-lin",
-    "sor_lin": "SOR-lin",
-    "gs_var": "GS-var",
-    "sor_var": "SOR-var",
-}
 BLOCK_SOLVERS = {  # name: (over-relaxed, re-linearised at every block update, blocks)
     "gs": (False, True, "robot"),
     "sor": (True, True, "robot"),
@@ -77,6 +68,12 @@ same linear system, one block per variable (Bertsekas and Tsitsiklis' block Gaus
 the factor graph's granularity), robot after robot."""
 ROBOT_BLOCKS = [k for k, v in BLOCK_SOLVERS.items() if v[2] == "robot"]
 VARIABLE_BLOCKS = [k for k, v in BLOCK_SOLVERS.items() if v[2] == "variable"]
+
+
+def label_of(name: str) -> str:
+    """A curve's name in the figure: ``gbp`` -> GBP, ``gs_lin`` -> GS-lin."""
+    head, _, tail = name.partition("_")
+    return head.upper() + (f"-{tail}" if tail else "")
 
 
 def gs_run(  # noqa: ANN001
@@ -100,37 +97,27 @@ def gs_run(  # noqa: ANN001
         "settings": asdict(s),
         "sweeps": sweeps,
     }
-    want = _jsonable(want)
-    bar.start(label)
+    want = json.loads(json.dumps(want))  # as stored: tuples as lists
 
     def compute() -> dict[str, Any]:
         swarm = Swarm.of(World(cfg.world), cfg.gbp).sense_all()
         r = solve_block(swarm, sweeps, s, on_sweep=lambda k, _p: bar.iteration(k, sweeps))
-        return {k: r[k] for k in ("history", "accepted", "rejected", "omega", "wall_s")}
+        keep = ("history", "accepted", "rejected", "omega", "wall_s")
+        return {k: r[k] for k in keep} | {"config": want}
 
-    res = C.cached_json(runs / key, want, compute)
-    bar.done()
-    return res
-
-
-def _jsonable(x: Any) -> Any:
-    import json
-
-    return json.loads(json.dumps(x))
+    return C.cached_json(runs / key, want, compute, bar, label)
 
 
 def gbp_curve(cfg: RunConfig, runs: Path, bar: C.Bar, iters: int, label: str) -> dict[str, Any]:
     """Whole-graph GBP from the start for ``iters`` iterations (cached), with the metrics
     after every iteration (``per_iteration``)."""
-    res, _ = C.gbp_run(
-        cfg, runs, bar, batch=True, batch_iters=iters, per_iteration=True, label=label
-    )
-    return res
+    kw = {"batch": True, "batch_iters": iters, "per_iteration": True, "label": label}
+    return C.gbp_run(cfg, runs, bar, **kw)[0]
 
 
 def all_curves(series: list) -> dict[str, list]:
     """``{"var.field": (seeds, K) curve}`` of every metric of per-iteration histories."""
-    return {f"{v}.{f}": C.curves(series, v, f).tolist() for v, fs in C.FIELDS.items() for f in fs}
+    return {f"{v}.{f}": C.curves(series, v, f).tolist() for v, f in C.METRICS}
 
 
 def first_below(curve: np.ndarray, level: float) -> int | None:
@@ -222,10 +209,10 @@ def checks(left: dict[str, Any], right: dict[str, Any]) -> list[C.Check]:
         out.append(
             C.Check(
                 "GBP reaches LM's final T_WB ATE + 10 % in fewer iterations than GS and SOR"
-                f" ({kind} blocks: " + ", ".join(LABELS[name] for name in others) + ")",
+                f" ({kind} blocks: " + ", ".join(label_of(name) for name in others) + ")",
                 all(it(r["gbp"]) < it(r[name]) for name in others),
                 f"level {left['reach_level_m']:.4f} m; first iteration: "
-                + ", ".join(f"{LABELS[name]} {r[name]}" for name in ["gbp", *others])
+                + ", ".join(f"{label_of(name)} {r[name]}" for name in ["gbp", *others])
                 + " (None: not within the run)",
             )
         )
@@ -257,10 +244,10 @@ def checks(left: dict[str, Any], right: dict[str, Any]) -> list[C.Check]:
 def plot(left: dict[str, Any], right: dict[str, Any], path) -> None:  # noqa: ANN001
     plt = C.plt()
     fig, axes = plt.subplots(3, 2, figsize=(11, 9), sharex="col")
-    for row, (v, f) in enumerate(PANELS):
+    for row, (v, f) in enumerate(C.PANELS):
         ax = axes[row, 0]
         for name in left["curves"]:
-            lab = LABELS[name] + (f" (omega={left['omega_sor']:g})" if "sor" in name else "")
+            lab = label_of(name) + (f" (omega={left['omega_sor']:g})" if "sor" in name else "")
             ys = np.array(left["curves"][name][f"{v}.{f}"])
             C.band(ax, np.arange(ys.shape[1]), ys, lab)
         ax.axhline(left["lm_final"][v][f]["mean"], color="k", ls="--", lw=1, label="LM (final)")
@@ -297,7 +284,7 @@ def _rounds(left: dict[str, Any]) -> str:
     return (
         " In sequential communication rounds (a GBP iteration is one parallel round, a sweep "
         f"N = {n} rounds, robot after robot): "
-        + ", ".join(f"{LABELS[k]} {rounds(k, x)}" for k, x in r.items())
+        + ", ".join(f"{label_of(k)} {rounds(k, x)}" for k, x in r.items())
         + "."
     )
 
@@ -319,17 +306,16 @@ def body_md(left: dict[str, Any], right: dict[str, Any], args: Any) -> str:
     ks = [k for k in (0, 1, 2, 5, 10, 20, 50, 100, 200, 300) if k <= K]
     rows = []
     for name in left["curves"]:
-        lab = LABELS[name]
-        for v, f in PANELS:
+        for v, f in C.PANELS:
             ys = np.array(left["curves"][name][f"{v}.{f}"]).mean(0)
-            rows.append([lab, v] + [f"{ys[k]:.4f}" for k in ks])
-    for v, f in PANELS:
+            rows.append([label_of(name), v] + [f"{ys[k]:.4f}" for k in ks])
+    for v, f in C.PANELS:
         rows.append(["LM final", v] + [C.pm(left["lm_final"][v][f], 4)] + [""] * (len(ks) - 1))
     lines.append(C.md_table(["", "", *[f"k={k}" for k in ks]], rows))
     lines += [
         "",
         f"First iteration whose mean T_WB ATE is within LM + 10 % ({left['reach_level_m']:.4f} m):"
-        + ", ".join(f" {LABELS[k]} {x}" for k, x in left["reach"].items())
+        + ", ".join(f" {label_of(k)} {x}" for k, x in left["reach"].items())
         + "."
         + _rounds(left),
         "",
@@ -342,24 +328,24 @@ def body_md(left: dict[str, Any], right: dict[str, Any], args: Any) -> str:
         " neighbouring blocks so strongly that these sweeps creep (see"
         " tests/test_experiments.py), while robot blocks solve those couplings exactly.",
         "",
-        "Mean wall time per run [s]: "
-        + ", ".join(f"{k} {v[0]:.1f}" for k, v in left["wall_s"].items()),
+        walls(left),
         "",
         "### Right: final RMSE against the inter-robot message loss",
         "",
-    ]
-    rows = []
-    for name, a in right["final"].items():
-        rows.append([name] + [C.pm(a[v][f], 4) for v, fs in C.FIELDS.items() for f in fs])
-    lines.append(
-        C.md_table(["loss", *[C.LABELS[(v, f)] for v, fs in C.FIELDS.items() for f in fs]], rows)
-    )
-    lines += [
+        C.md_table(
+            ["loss", *C.LABELS.values()],
+            [[name, *C.metric_cells(a)] for name, a in right["final"].items()],
+        ),
         "",
-        "Mean wall time per run [s]: "
-        + ", ".join(f"{k} {v[0]:.1f}" for k, v in right["wall_s"].items()),
+        walls(right),
     ]
     return "\n".join(lines) + "\n"
+
+
+def walls(side: dict[str, Any]) -> str:
+    return "Mean wall time per run [s]: " + ", ".join(
+        f"{k} {v[0]:.1f}" for k, v in side["wall_s"].items()
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

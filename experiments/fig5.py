@@ -44,7 +44,6 @@ QUICK = {
     "outliers": [0.0, 0.2, 0.4],
     "radii": [0.0, 4.0, 8.0, 20.0, math.inf],
 }
-PANELS = (("T_WB", "ate_m"), ("T_BS", "ate_m"), ("t_BM", "ate_m"))
 
 
 def _floats(s: str) -> list[float]:
@@ -166,7 +165,7 @@ def plot(d: dict[str, Any], path) -> None:  # noqa: ANN001
     fr = [float(k) for k in d["left"]["dcs"]]
     radii = list(d["right"])
     xr = np.arange(len(radii))
-    for row, (v, f) in enumerate(PANELS):
+    for row, (v, f) in enumerate(C.PANELS):
         ax = axes[row, 0]
         for key, lab, m in (("dcs", "DCS on", "o-"), ("nodcs", "DCS off", "s--")):
             mu = [d["left"][key][k]["final"][v][f]["mean"] for k in d["left"][key]]
@@ -205,7 +204,7 @@ def plot(d: dict[str, Any], path) -> None:  # noqa: ANN001
 
 
 def body_md(d: dict[str, Any], args: Any) -> str:
-    cols = [C.LABELS[(v, f)] for v, fs in C.FIELDS.items() for f in fs]
+    cols = list(C.LABELS.values())
     lines = [
         f"N = {d['robots']}, T = {d['steps']}, {d['iters']} GBP iterations per step, "
         f"{d['seeds']} seeds, backend {args.backend}; final RMSE, mean ± sample std.",
@@ -218,18 +217,14 @@ def body_md(d: dict[str, Any], args: Any) -> str:
     rows = []
     for frac in d["left"]["dcs"]:
         for key, lab in (("dcs", "on"), ("nodcs", "off")):
-            a = d["left"][key][frac]["final"]
-            rows.append(
-                [f"{float(frac):.0%}", lab]
-                + [C.pm(a[v][f], 4) for v, fs in C.FIELDS.items() for f in fs]
-            )
+            rows.append([f"{float(frac):.0%}", lab, *C.metric_cells(d["left"][key][frac]["final"])])
     lines.append(C.md_table(["outliers", "DCS", *cols], rows))
     lines += ["", "### Right: communication radius (DCS on)", ""]
     rows = []
     for k, x in d["right"].items():
         pm, ps = x["pairs_ever_in_range"]
         pr = f"{100 * pm:.1f} ± {100 * ps:.1f}" if d["seeds"] > 1 else f"{100 * pm:.1f}"
-        rows.append([k, pr] + [C.pm(x["final"][v][f], 4) for v, fs in C.FIELDS.items() for f in fs])
+        rows.append([k, pr, *C.metric_cells(x["final"])])
     lines.append(C.md_table(["radius", "pairs ever in range [%]", *cols], rows))
     walls = [x["wall_s"][0] for x in d["right"].values()]
     lines += ["", f"Mean wall time per run of the radius sweep: {np.mean(walls):.0f} s."]

@@ -137,15 +137,14 @@ def checks(per: dict[str, Any], robots: Sequence[int]) -> list[C.Check]:
     #    depend on N, but few robots and seeds make a small, noisy sample of it)
     worst, where, extra = 0.0, "", []
     for n in robots:
-        for var, fields in C.FIELDS.items():
-            for f in fields:
-                ours = per[str(n)]["aggregate"]["initial"][var][f]["mean"]
-                ref = paper(n if n in PAPER else 16, var, f, "initial")
-                rel = abs(ours / ref - 1.0)
-                if n not in PAPER:
-                    extra.append(rel)
-                elif rel > worst:
-                    worst, where = rel, f"N={n} {var} {f}: {ours:.3f} vs {ref:.3f}"
+        for var, f in C.METRICS:
+            ours = per[str(n)]["aggregate"]["initial"][var][f]["mean"]
+            ref = paper(n if n in PAPER else 16, var, f, "initial")
+            rel = abs(ours / ref - 1.0)
+            if n not in PAPER:
+                extra.append(rel)
+            elif rel > worst:
+                worst, where = rel, f"N={n} {var} {f}: {ours:.3f} vs {ref:.3f}"
     note = f"; N not in the paper: up to {max(extra):.1%} from its N=16 row" if extra else ""
     if where:
         out.append(
@@ -159,11 +158,10 @@ def checks(per: dict[str, Any], robots: Sequence[int]) -> list[C.Check]:
     worst, where = 0.0, ""
     for n in robots:
         a = per[str(n)]["aggregate"]
-        for var, fields in C.FIELDS.items():
-            for f in fields:
-                r = a["gbp_calib"][var][f]["mean"] / a["lm"][var][f]["mean"]
-                if r > worst:
-                    worst, where = r, f"N={n} {var} {f}"
+        for var, f in C.METRICS:
+            r = a["gbp_calib"][var][f]["mean"] / a["lm"][var][f]["mean"]
+            if r > worst:
+                worst, where = r, f"N={n} {var} {f}"
     out.append(
         C.Check(
             "GBP w/ calib within 1.15x of LM (every metric)",

@@ -17,11 +17,10 @@ each pose reported at the window's lag (``run_map(lag=30)``). Writes ``table2.md
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -31,9 +30,11 @@ from agent.gbp.settings import GBPSettings
 from coordinator.baselines.batch_map import run_map
 from coordinator.cli.options import progress_bar
 from coordinator.runs.mrclam import run_inproc
+from coordinator.runs.result import write_json
 from coordinator.world.mrclam import MrclamConfig, default_dataset_path, load
-from experiments.common import command_line, git_state
+from experiments import common as C
 
+NAME = "table2"
 #: Table II of the paper: RMSE ATE [m] on MR.CLAM datasets 1-4 and their average.
 PAPER = {
     (False, False): [0.102, 0.0976, 0.0690, 0.0712, 0.0851],
@@ -42,15 +43,16 @@ PAPER = {
     (True, True): [0.111, 0.120, 0.0825, 0.0809, 0.0984],
 }
 ROWS = [(False, False), (False, True), (True, False), (True, True)]  # (noise, auto-calib)
-
-RESULTS = Path(__file__).resolve().parent / "results"
-
-
 LAG_EVERY = 5  # the lag MAP's solve interval: each pose reported at lag W to W + 4 steps
 
 
 def mark(b: bool) -> str:
     return "yes" if b else "no"
+
+
+def accuracy(res: dict[str, Any]) -> dict[str, float]:
+    """The final T_WB RMSE of a run's results: ``ate_m``, ``are_deg``."""
+    return {k: res["final"]["T_WB"][k] for k in ("ate_m", "are_deg")}
 
 
 def run_rows(
@@ -71,24 +73,24 @@ def run_rows(
     steps = ds.times.shape[0] - 1
     rows = []
     with progress_bar(console) as prog:
+
+        def bar(label: str, total: int) -> Callable[[int, int], None]:
+            task = prog.add_task(label, total=total)
+            return lambda k, n: prog.update(task, completed=k)
+
         overall = prog.add_task("Table II rows", total=len(ROWS))
         for noise, calib in ROWS:
             cfg = dataclasses.replace(
                 base, calib=calib, calib_noise=noise, gbp=GBPSettings(iters_per_step=iters)
             )
-            task = prog.add_task(
-                f"noise {mark(noise)}, auto-calib {mark(calib)}", total=steps * iters
-            )
-            res = run_inproc(
-                cfg, ds, lambda k, n, task=task: prog.update(task, completed=k)
-            ).to_json()
+            label = f"noise {mark(noise)}, auto-calib {mark(calib)}"
+            res = run_inproc(cfg, ds, bar(label, steps * iters)).to_json()
             cal = res["calibration"]
             rows.append(
                 {
                     "noise": noise,
                     "autocalib": calib,
-                    "ate_m": res["final"]["T_WB"]["ate_m"],
-                    "are_deg": res["final"]["T_WB"]["are_deg"],
+                    **accuracy(res),
                     "dead_reckoning_ate_m": res["initial"]["T_WB"]["ate_m"],
                     "T_BS_given_offset": cal["given_offset"],
                     "T_BS_estimated_offset": cal["estimated_offset"],
@@ -102,39 +104,25 @@ def run_rows(
                 }
             )
             if centralised:
-                task = prog.add_task("  centralised MAP", total=steps)
-                m = run_map(
-                    cfg, ds, progress=lambda k, n, task=task: prog.update(task, completed=k)
-                ).to_json()
-                mc = m["calibration"]
-                rows[-1]["map"] = {
-                    "ate_m": m["final"]["T_WB"]["ate_m"],
-                    "are_deg": m["final"]["T_WB"]["are_deg"],
-                    "T_BS_estimated_offset": mc["estimated_offset"],
-                    "T_BS_estimated_xy_deg": mc["estimated_T_BS_xy_deg"],
+                m = run_map(cfg, ds, progress=bar("  centralised MAP", steps)).to_json()
+                rows[-1]["map"] = accuracy(m) | {
+                    "T_BS_estimated_offset": m["calibration"]["estimated_offset"],
+                    "T_BS_estimated_xy_deg": m["calibration"]["estimated_T_BS_xy_deg"],
                     "cost": m["map"][-1]["cost"],
                     "solves": len(m["map"]),
                     "stops": sorted({x["stop"] for x in m["map"]}),
                     "every": m["config"]["map_every"],
                     "wall_s": m["wall_s"],
                 }
-                if lag_every is not None:
-                    task = prog.add_task(f"  centralised MAP, lag {window}", total=steps)
-                    m = run_map(
-                        cfg,
-                        ds,
-                        every=lag_every,
-                        lag=window,
-                        progress=lambda k, n, task=task: prog.update(task, completed=k),
-                    ).to_json()
-                    rows[-1]["map_lag"] = {
-                        "ate_m": m["final"]["T_WB"]["ate_m"],
-                        "are_deg": m["final"]["T_WB"]["are_deg"],
-                        "T_BS_estimated_offset": m["calibration"]["estimated_offset"],
-                        "lag": window,
-                        "every": lag_every,
-                        "wall_s": m["wall_s"],
-                    }
+            if centralised and lag_every is not None:
+                progress = bar(f"  centralised MAP, lag {window}", steps)
+                m = run_map(cfg, ds, every=lag_every, lag=window, progress=progress).to_json()
+                rows[-1]["map_lag"] = accuracy(m) | {
+                    "T_BS_estimated_offset": m["calibration"]["estimated_offset"],
+                    "lag": window,
+                    "every": lag_every,
+                    "wall_s": m["wall_s"],
+                }
             prog.advance(overall)
     return rows, steps
 
@@ -162,65 +150,51 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         ml = rows[0]["map_lag"]
         lines += [LAG_MD.format(lag=ml["lag"], every=ml["every"], last=ml["lag"] + ml["every"] - 1)]
         lines += [""]
-    lines += [
-        "| Noise | Auto calib. | paper 1 | paper 2 | paper 3 | paper 4 | paper avg. "
-        "| **ours ATE [m]** | ours ARE [deg] | T_BS offset given -> estimated "
-        "(RMSE over robots) | wall [s] |"
-        + (" centralised MAP: ATE [m] | MAP T_BS offset |" if has_map else "")
-        + (" MAP at the window's lag: ATE [m] |" if has_lag else ""),
-        "|---|---|---|---|---|---|---|---|---|---|---|"
-        + ("---|---|" if has_map else "")
-        + ("---|" if has_lag else ""),
-    ]
+    head = ["Noise", "Auto calib.", *[f"paper {k}" for k in (1, 2, 3, 4, "avg.")]]
+    head += ["**ours ATE [m]**", "ours ARE [deg]"]
+    head += ["T_BS offset given -> estimated (RMSE over robots)", "wall [s]"]
+    head += ["centralised MAP: ATE [m]", "MAP T_BS offset"] if has_map else []
+    head += ["MAP at the window's lag: ATE [m]"] if has_lag else []
+
+    def offset(o: dict[str, float]) -> str:
+        return f"{o['t_rmse_m']:.3f} m, {o['r_rmse_deg']:.2f} deg"
+
+    table = []
     for r in rows:
-        p = r["paper_datasets_1_4_and_avg"]
-        g, e = r["T_BS_given_offset"], r["T_BS_estimated_offset"]
-        if r["autocalib"]:
-            off = (
-                f"{g['t_rmse_m']:.3f} m, {g['r_rmse_deg']:.2f} deg -> "
-                f"{e['t_rmse_m']:.3f} m, {e['r_rmse_deg']:.2f} deg"
-            )
-        else:
-            off = f"{g['t_rmse_m']:.3f} m, {g['r_rmse_deg']:.2f} deg (held fixed)"
-        row = (
-            f"| {mark(r['noise'])} | {mark(r['autocalib'])} | "
-            + " | ".join(f"{x:.4g}" for x in p)
-            + f" | **{r['ate_m']:.4f}** | {r['are_deg']:.2f} | {off} | {r['wall_s']:.0f} |"
-        )
+        given, cal = offset(r["T_BS_given_offset"]), r["autocalib"]
+        off = f"{given} -> {offset(r['T_BS_estimated_offset'])}" if cal else f"{given} (held fixed)"
+        row = [mark(r["noise"]), mark(cal), *[f"{x:.4g}" for x in r["paper_datasets_1_4_and_avg"]]]
+        row += [f"**{r['ate_m']:.4f}**", f"{r['are_deg']:.2f}", off, f"{r['wall_s']:.0f}"]
         if has_map:
-            m = r["map"]
-            mo = m["T_BS_estimated_offset"]
-            moff = f"{mo['t_rmse_m']:.3f} m, {mo['r_rmse_deg']:.2f} deg" if r["autocalib"] else "-"
-            row += f" {m['ate_m']:.4f} | {moff} |"
+            moff = offset(r["map"]["T_BS_estimated_offset"]) if cal else "-"
+            row += [f"{r['map']['ate_m']:.4f}", moff]
         if has_lag:
-            row += f" {r['map_lag']['ate_m']:.4f} |"
-        lines.append(row)
+            row.append(f"{r['map_lag']['ate_m']:.4f}")
+        table.append(row)
     dr = rows[0]["dead_reckoning_ate_m"]
     lines += [
+        C.md_table(head, table),
         "",
         f"Dead reckoning from the true start pose: RMSE ATE {dr:.3f} m.",
         "",
         "Sensor extrinsic per robot (x [m], y [m], theta [deg]; the truth is the identity), "
         "runs with auto-calibration:",
         "",
-        "| Noise | robot | given | estimated |" + (" centralised MAP |" if has_map else ""),
-        "|---|---|---|---|" + ("---|" if has_map else ""),
     ]
+
+    def xy_deg(v: list[float]) -> str:
+        return f"{v[0]:+.3f}, {v[1]:+.3f}, {v[2]:+.2f}"
+
+    table, subjects = [], meta.get("subjects", list(range(1, 6)))
     for r in rows:
         if not r["autocalib"] or "T_BS_given_xy_deg" not in r:
             continue
-        for i, (g, e) in enumerate(
-            zip(r["T_BS_given_xy_deg"], r["T_BS_estimated_xy_deg"], strict=True)
-        ):
-            line = (
-                f"| {mark(r['noise'])} | {meta.get('subjects', list(range(1, 6)))[i]} | "
-                f"{g[0]:+.3f}, {g[1]:+.3f}, {g[2]:+.2f} | {e[0]:+.3f}, {e[1]:+.3f}, {e[2]:+.2f} |"
-            )
-            if has_map:
-                c = r["map"]["T_BS_estimated_xy_deg"][i]
-                line += f" {c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.2f} |"
-            lines.append(line)
-    lines.append("")
+        pairs = zip(r["T_BS_given_xy_deg"], r["T_BS_estimated_xy_deg"], strict=True)
+        for i, (g, e) in enumerate(pairs):
+            line = [mark(r["noise"]), subjects[i], xy_deg(g), xy_deg(e)]
+            table.append(line + ([xy_deg(r["map"]["T_BS_estimated_xy_deg"][i])] if has_map else []))
+    head = ["Noise", "robot", "given", "estimated"] + (["centralised MAP"] if has_map else [])
+    lines += [C.md_table(head, table), ""]
     return "\n".join(lines)
 
 
@@ -265,13 +239,7 @@ def output_stem(per_m: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.table2", description=__doc__.splitlines()[0]
-    )
-    p.add_argument("--quick", action="store_true", help="the first 120 s of data only")
-    p.add_argument(
-        "--out", type=Path, default=None, help=f"default {RESULTS} ({RESULTS}/quick with --quick)"
-    )
+    p = C.parser(NAME, __doc__, backend=False, seeds=False, quick="the first 120 s of data only")
     p.add_argument("--dataset", type=Path, default=None, help="default: the shared dataset 6")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--iters", type=int, default=30)
@@ -305,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="leave out the MAP at the window's lag (about 4 minutes per row)",
     )
-    a = p.parse_args(argv)
+    a = C.parse(p, argv, {}, {})
     if not (0.0 <= a.range_sigma_per_m < float("inf")):
         p.error(f"--range-sigma-per-m: invalid value {a.range_sigma_per_m!r} (>= 0)")
     console = Console()
@@ -329,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     lag_every = None if a.no_lag_map else LAG_EVERY
     rows, steps = run_rows(base, a.iters, console, not a.no_map, lag_every)
     meta = {
-        "command": command_line("table2", argv),
+        "command": C.command_line(NAME, argv),
         "dataset_name": dataset.name,
         "motion_compensation": a.motion_compensation,
         "range_sigma_per_m": a.range_sigma_per_m,
@@ -342,12 +310,10 @@ def main(argv: list[str] | None = None) -> int:
         "seed": a.seed,
         "quick": a.quick,
         "wall_s": time.perf_counter() - t0,
+        "git": C.git_state(),
     }
-    meta["git"] = git_state()
-    out = a.out if a.out is not None else (RESULTS / "quick" if a.quick else RESULTS)
-    out.mkdir(parents=True, exist_ok=True)
-    stem = output_stem(a.range_sigma_per_m)
-    (out / f"{stem}.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    out, stem = C.out_dir(a), output_stem(a.range_sigma_per_m)
+    write_json(out / f"{stem}.json", {"meta": meta, "rows": rows})
     md = markdown(rows, meta)
     (out / f"{stem}.md").write_text(md)
     console.print(md)

@@ -1,14 +1,6 @@
 """``swarm compose-run`` (the emulator in containers, :mod:`coordinator.deploy.compose`) and
 ``swarm fault`` (one fault into a running swarm, asked of its coordinator by a query on
-``swarm/<run>/ctl/fault``; inside compose:
-``docker compose -p PROJECT exec coordinator swarm fault kill 3``).
-
-``swarm compose-run`` takes the options of ``swarm run`` plus ``--faults FILE``: it checks
-every setting and the schedule first (failing at once, naming the bad one), builds the image
-if needed, runs the compose project, follows the coordinator's log, keeps every log under
-``--out DIR``, prints the report of ``swarm run`` and tears the project down: on success, on
-failure and on Ctrl-C. ``swarm fault KIND VALUE [--for N] [--at STEP] ...`` answers with the
-step the fault will be applied at, or why not."""
+``swarm/<run>/ctl/fault``); both: ``docs/compose.md``."""
 
 from __future__ import annotations
 
@@ -171,19 +163,18 @@ def show_progress(prog: Progress, robots: int, steps: int) -> Callable[[dict[str
     return on_record
 
 
-def print_memory(console: Console, mem: dict[str, Any]) -> None:
-    """The containers' peak memory by service, and the agent processes' own peak."""
+def report(console: Console, res: dict[str, Any], project: Project) -> None:
+    """The report of ``swarm run``, the faults, the containers' peak memory by service (and
+    the agent processes' own) and where the files are."""
+    print_report(res, console)
+    options.print_faults(res, console)
+    mem = res["compose"]["memory"]
     t = Table(title="peak memory per container (MB)")
     for col in ("service", "containers", "median", "max", "total"):
         t.add_column(col, justify="right")
     for svc, s in mem["by_service"].items():
-        t.add_row(
-            svc,
-            str(s["containers"]),
-            f"{s['median_mb']:.0f}",
-            f"{s['max_mb']:.0f}",
-            f"{s['total_mb']:.0f}",
-        )
+        mb = (f"{s[k]:.0f}" for k in ("median_mb", "max_mb", "total_mb"))
+        t.add_row(svc, str(s["containers"]), *mb)
     console.print(t)
     rss = mem.get("agent_process_rss_mb") or {}
     if rss:
@@ -191,14 +182,7 @@ def print_memory(console: Console, mem: dict[str, Any]) -> None:
             f"(cgroup peaks include page cache) agent process peak RSS: median "
             f"{rss['median']:.0f} MB, max {rss['max']:.0f} MB over {rss['agents']:.0f} agents"
         )
-
-
-def report(console: Console, res: dict[str, Any], project: Project) -> None:
-    """The report of ``swarm run``, the faults, the memory peaks and where the files are."""
     out = project.out
-    print_report(res, console)
-    options.print_faults(res, console)
-    print_memory(console, res["compose"]["memory"])
     n_logs = len(list((out / "logs").glob("agent-*.jsonl")))
     console.print(
         f"wall time {project.wall_s:.1f} s (up {project.up_s:.1f} s); agent logs: {n_logs} in "
@@ -258,18 +242,11 @@ def fault_spec(a: argparse.Namespace) -> dict[str, Any]:
     if a.kind not in ACTIONS:
         raise FaultError(f"KIND: {a.kind!r} is not one of {', '.join(ACTIONS)}")
     spec: dict[str, Any] = {a.kind: KINDS[a.kind].from_text(a.value)}
-    if a.at is not None:
-        spec["at"] = a.at
-    if a.for_ is not None:
-        spec["for"] = a.for_
-    if a.robots is not None:
-        spec["robots"] = (
-            a.robots if a.robots == "all" else [int(x) for x in a.robots.split(",") if x.strip()]
-        )
-    if a.jitter is not None:
-        spec["jitter"] = a.jitter
-    if a.layer is not None:
-        spec["layer"] = a.layer
+    robots = a.robots
+    if robots is not None and robots != "all":
+        robots = [int(x) for x in robots.split(",") if x.strip()]
+    given = {"at": a.at, "for": a.for_, "robots": robots, "jitter": a.jitter, "layer": a.layer}
+    spec |= {k: v for k, v in given.items() if v is not None}
     if a.no_wait:
         spec["wait"] = False
     return spec

@@ -1,16 +1,6 @@
-"""The emulator in containers: the image, the compose project, the coordinator's log
-followed, every container's peak memory, the run's files kept.
-
-``swarm compose-run`` (:mod:`coordinator.cli.compose`) checks every setting and the
-schedule first, then: :func:`build_image` if needed (``docker/build-image.sh``),
-:func:`prepare_out` (the run's folder under ``--out DIR``), and a :class:`Project` of its
-own through its life cycle: ``up`` (router, coordinator told to wait for N joins, N
-agents; with ``--sites 2`` two networks with a router each, the routers connected),
-``follow`` the coordinator's log while a :class:`MemorySampler` samples every container's
-peak memory, ``collect`` every log (the agents' JSON lines, the coordinator's log,
-results.json, and the containers' output in compose.log) and ``close`` (down: on
-success, on failure and on Ctrl-C).
-"""
+"""The emulator in containers, for ``swarm compose-run`` (:mod:`coordinator.cli.compose`,
+``docs/compose.md``): :func:`build_image`, :func:`prepare_out` (the run's folder) and a
+:class:`Project` through its life cycle."""
 
 from __future__ import annotations
 
@@ -24,7 +14,9 @@ import subprocess
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from subprocess import CompletedProcess
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -32,6 +24,10 @@ DEFAULT_IMAGE = "gbp-swarm:latest"
 COMPOSE_FILES = {1: "compose.yaml", 2: "compose.two-sites.yaml"}
 #: Where the coordinator's container finds the run's schedule (``GBP_SWARM_FAULTS``, mounted).
 FAULTS_IN_CONTAINER = "/faults/schedule.yaml"
+#: What build-image.sh stamps the image with (of the files git knows: names and content).
+STAMPED = ["pyproject.toml", "setup.cfg", "setup.py", "MANIFEST.in", "README.md", "README.rst"]
+STAMPED += ["LICENSE", "agent", "coordinator", "experiments", "protocol"]
+PROJECT, SERVICE = "com.docker.compose.project", "com.docker.compose.service"  # their labels
 
 
 class ComposeError(RuntimeError):
@@ -66,20 +62,17 @@ def docker_client() -> Any:
         raise ComposeError(f"the Docker Engine does not answer: {e}") from None
 
 
-def image_sources_label(client: Any, image: str) -> str | None:
-    try:
-        return client.images.get(image).labels.get("gbp-swarm.sources")
-    except Exception:  # noqa: BLE001 - missing image
-        return None
-
-
 def build_image(image: str, mode: str, client: Any, log: Callable[[str], None]) -> float:
     """Run docker/build-image.sh (cached: cheap when nothing changed); returns seconds."""
+    try:
+        found = client.images.get(image)
+    except Exception:  # noqa: BLE001 - missing image
+        found = None
     if mode == "never":
-        if image_sources_label(client, image) is None and not _image_exists(client, image):
+        if found is None:
             raise ComposeError(f"--build never: image {image} does not exist")
         return 0.0
-    if mode == "auto" and _image_exists(client, image) and not _sources_changed(client, image):
+    if mode == "auto" and found is not None and not _sources_changed(found):
         return 0.0
     script = ROOT / "docker" / "build-image.sh"
     if not script.exists():
@@ -92,50 +85,19 @@ def build_image(image: str, mode: str, client: Any, log: Callable[[str], None]) 
     return time.perf_counter() - t0
 
 
-def _image_exists(client: Any, image: str) -> bool:
-    try:
-        client.images.get(image)
-        return True
-    except Exception:  # noqa: BLE001
-        return False
-
-
-def _sources_changed(client: Any, image: str) -> bool:
-    """True if the project's sources differ from those the image was built from (the
-    same stamp build-image.sh computes: the package files git knows, names and content)."""
+def _sources_changed(image: Any) -> bool:
+    """True if the project's sources differ from those the image was built from."""
     import hashlib
 
-    label = image_sources_label(client, image)
+    label = image.labels.get("gbp-swarm.sources")
     if label is None:
         return True
+    git = ["git", "ls-files", "-co", "--exclude-standard", "--", *STAMPED]
     try:
-        files = subprocess.run(
-            [
-                "git",
-                "ls-files",
-                "-co",
-                "--exclude-standard",
-                "--",
-                "pyproject.toml",
-                "setup.cfg",
-                "setup.py",
-                "MANIFEST.in",
-                "README.md",
-                "README.rst",
-                "LICENSE",
-                "agent",
-                "coordinator",
-                "experiments",
-                "protocol",
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.split()
+        r = subprocess.run(git, cwd=ROOT, capture_output=True, text=True, check=True)
     except (OSError, subprocess.CalledProcessError):
         return True
-    files = sorted({f for f in files if (ROOT / f).is_file()})
+    files = sorted({f for f in r.stdout.split() if (ROOT / f).is_file()})
     h = hashlib.sha256()
     h.update("".join(f + "\n" for f in files).encode())
     for f in files:
@@ -182,18 +144,14 @@ class MemorySampler(threading.Thread):
 
     def sample(self) -> None:
         try:
-            cs = self.client.containers.list(
-                filters={"label": f"com.docker.compose.project={self.project}"}
-            )
+            cs = self.client.containers.list(filters={"label": f"{PROJECT}={self.project}"})
         except Exception:  # noqa: BLE001
             return
         for c in cs:
             b = peak_memory_bytes(c)
             if b is None:
                 continue
-            rec = self.peaks.setdefault(
-                c.name, {"service": c.labels.get("com.docker.compose.service", "?"), "peak": 0}
-            )
+            rec = self.peaks.setdefault(c.name, {"service": c.labels.get(SERVICE, "?"), "peak": 0})
             rec["peak"] = max(rec["peak"], b)
 
     def stop(self) -> None:
@@ -216,22 +174,18 @@ def run_name_of(out: Path) -> str:
 
 def swarm_env(a: argparse.Namespace, run: str, faults_in_container: str | None) -> dict[str, str]:
     """The SWARM_* settings of the coordinator, from compose-run's options."""
-
-    def b(v: bool) -> str:
-        return "true" if v else "false"
-
     env = {
         "SWARM_RUN": run,
         "SWARM_ROBOTS": str(a.robots),
         "SWARM_STEPS": str(a.steps),
         "SWARM_ITERS": str(a.iters),
         "SWARM_SEED": str(a.seed),
-        "SWARM_CALIB": b(a.calib),
-        "SWARM_ROBUST": b(a.robust),
+        "SWARM_CALIB": str(a.calib).lower(),
+        "SWARM_ROBUST": str(a.robust).lower(),
         "SWARM_DROPOUT": repr(a.dropout),
         "SWARM_OUTLIERS": repr(a.outliers),
         "SWARM_LAMBDA_MAX": repr(a.lambda_max),
-        "SWARM_PAPER_LAMBDA": b(a.paper_lambda),
+        "SWARM_PAPER_LAMBDA": str(a.paper_lambda).lower(),
         "SWARM_COMM_LOSS": repr(a.comm_loss),
         "SWARM_SENSOR": a.sensor,
         "SWARM_WINDOW_PRIOR": a.window_prior,
@@ -269,16 +223,9 @@ def follow_log(path: Path, pos: int) -> tuple[list[dict[str, Any]], int]:
 
 def _service_container(client: Any, project: str, service: str, timeout: float = 60.0) -> Any:
     deadline = time.monotonic() + timeout
+    labels = [f"{PROJECT}={project}", f"{SERVICE}={service}"]
     while True:
-        cs = client.containers.list(
-            all=True,
-            filters={
-                "label": [
-                    f"com.docker.compose.project={project}",
-                    f"com.docker.compose.service={service}",
-                ]
-            },
-        )
+        cs = client.containers.list(all=True, filters={"label": labels})
         if cs:
             return cs[0]
         if time.monotonic() > deadline:
@@ -286,22 +233,13 @@ def _service_container(client: Any, project: str, service: str, timeout: float =
         time.sleep(0.5)
 
 
-def _wait_services_exit(
-    client: Any, project: str, services: tuple[str, ...], timeout: float
-) -> None:
+def _wait_exit(client: Any, project: str, services: tuple[str, ...], timeout: float) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        cs = client.containers.list(filters={"label": f"com.docker.compose.project={project}"})
-        if not [c for c in cs if c.labels.get("com.docker.compose.service") in services]:
+        cs = client.containers.list(filters={"label": f"{PROJECT}={project}"})
+        if not [c for c in cs if c.labels.get(SERVICE) in services]:
             return
         time.sleep(0.5)
-
-
-def _agent_rss(log_dir: Path) -> dict[str, float]:
-    """The agents' own peak resident memory (ru_maxrss, from their bye events)."""
-    from coordinator.runtime.launcher import agent_peak_memory
-
-    return {k: round(v, 1) for k, v in agent_peak_memory(log_dir).items()}
 
 
 def _memory_summary(peaks: dict[str, dict[str, Any]]) -> dict[str, Any]:
@@ -347,48 +285,40 @@ def prepare_out(out: Path, schedule: Path | None) -> Path | None:
     return faults_dir
 
 
+@dataclass
 class Project:
     """The compose project of one run, through its life cycle: :meth:`up`, :meth:`follow`
     the coordinator's log to its end, :meth:`collect` the logs, results and memory peaks,
     :meth:`close` (down). Its clock starts when it is made."""
 
-    def __init__(
-        self,
-        command: list[str],
-        file: Path,
-        name: str,
-        client: Any,
-        out: Path,
-        swarm: dict[str, str],
-        faults_dir: Path | None,
-        sites: int,
-        robots: int,
-        image: str,
-        sample_period: float,
-    ) -> None:
-        """``command``: :func:`compose_command`; ``swarm``: the programs' settings
-        (:func:`swarm_env`); ``faults_dir``: :func:`prepare_out`'s."""
-        self.name, self.client, self.out = name, client, out
-        self.sites, self.robots, self.image = sites, robots, image
-        self.base = [*command, "-f", str(file), "-p", name]
+    command: list[str]  # compose_command()
+    file: Path
+    name: str
+    client: Any
+    out: Path
+    swarm: dict[str, str]  # the programs' settings: swarm_env()
+    faults_dir: Path | None  # prepare_out()'s
+    sites: int
+    robots: int
+    image: str
+    sample_period: float
+
+    def __post_init__(self) -> None:
+        self.base = [*self.command, "-f", str(self.file), "-p", self.name]
         # SWARM_* for the programs, GBP_SWARM_* for compose
         self.env = {k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}
-        self.env |= swarm
-        self.env |= {
-            "COMPOSE_PROJECT_NAME": name,
-            "GBP_SWARM_IMAGE": image,
-            "GBP_SWARM_RUNS": str(out.parent),
-            "GBP_SWARM_FAULTS": str(faults_dir or (ROOT / "faults")),
+        self.env |= self.swarm | {
+            "COMPOSE_PROJECT_NAME": self.name,
+            "GBP_SWARM_IMAGE": self.image,
+            "GBP_SWARM_RUNS": str(self.out.parent),
+            "GBP_SWARM_FAULTS": str(self.faults_dir or (ROOT / "faults")),
         }
-        self.sampler = MemorySampler(client, name, period=sample_period)
+        self.sampler = MemorySampler(self.client, self.name, period=self.sample_period)
         self.coordinator: Any = None
         self.t0 = time.perf_counter()
-        self.up_s = 0.0
-        self.wall_s = 0.0
+        self.up_s = self.wall_s = 0.0
 
-    def dc(
-        self, *args: str, check: bool = True, timeout: float = 600
-    ) -> subprocess.CompletedProcess:
+    def dc(self, *args: str, check: bool = True, timeout: float = 600) -> CompletedProcess:
         """``docker compose -f FILE -p NAME ARGS``; ComposeError if it fails and ``check``."""
         r = subprocess.run(
             [*self.base, *args], env=self.env, capture_output=True, text=True, timeout=timeout
@@ -438,16 +368,19 @@ class Project:
         self.wall_s = time.perf_counter() - self.t0
         self.sampler.stop()
         # give the agents a moment to write their bye and exit
-        _wait_services_exit(self.client, self.name, ("agent", "agent_a", "agent_b"), 20.0)
+        _wait_exit(self.client, self.name, ("agent", "agent_a", "agent_b"), 20.0)
         self.sampler.sample()
         logs = self.dc("logs", "--no-color", check=False, timeout=120)
         (self.out / "compose.log").write_text(logs.stdout or "")
         if code != 0 or not (self.out / "results.json").exists():
             tail = "\n".join((logs.stdout or "").splitlines()[-40:])
             raise ComposeError(f"the coordinator exited with code {code}; last output:\n{tail}")
+        from coordinator.runtime.launcher import agent_peak_memory
+
         res = json.loads((self.out / "results.json").read_text())
         mem = _memory_summary(self.sampler.peaks)
-        mem["agent_process_rss_mb"] = _agent_rss(self.out / "logs")
+        rss = agent_peak_memory(self.out / "logs")  # the agents' own ru_maxrss (bye events)
+        mem["agent_process_rss_mb"] = {k: round(v, 1) for k, v in rss.items()}
         res["compose"] = {
             "project": self.name,
             "sites": self.sites,

@@ -1,21 +1,6 @@
-"""Faults on containers through the Docker Engine API (the ``docker`` Python SDK).
-
-The coordinator runs this when it is given the Docker socket (compose mounts
-``/var/run/docker.sock`` into the coordinator's container). A robot's container is found
-from the hostname it sent in its JoinRequest, which under docker is its container id.
-
-- ``pause``/``unpause``: the cgroup freezer (``docker pause``); the robot's process and its
-  TCP connections stay, frozen.
-- ``kill``: SIGKILL to the container (``docker kill``); the container stays, exited, with its
-  anonymous volumes (the journal).
-- ``restart``: ``docker start`` of that same container (stopped first if it is running):
-  same hostname, same journal volume, a fresh network namespace.
-- kernel impairments, inside the robot's network namespace (the container needs
-  ``NET_ADMIN``), on every interface but ``lo``, egress only (as netem does):
-  ``tc qdisc replace ... netem delay D J loss P`` where the kernel has netem; else loss by an
-  iptables rule ``-m statistic --mode random --probability P -j DROP`` in a chain of ours
-  (``GBP_FAULT``), and no kernel delay (the injector then emulates delay in the transport).
-"""
+"""Faults on containers through the Docker Engine API (the ``docker`` SDK), for a coordinator
+given the Docker socket; what each fault does in a container: ``docs/compose.md``. A robot's
+container is found from the hostname of its JoinRequest (under docker, its container id)."""
 
 from __future__ import annotations
 

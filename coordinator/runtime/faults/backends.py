@@ -1,31 +1,30 @@
 """Who acts on robots outside the channel model: the :class:`FaultBackend` protocol,
-:class:`NoBackend` (channel-model faults only) and :class:`ProcessBackend` (``swarm run``:
-signals to the agent processes). Compose's is
-:class:`coordinator.deploy.dockerfaults.DockerBackend` (the Docker Engine API)."""
+:class:`NoBackend` and :class:`ProcessBackend` (``swarm run``); compose's is
+:class:`coordinator.deploy.dockerfaults.DockerBackend`."""
 
 from __future__ import annotations
 
+import signal
+import subprocess
 from collections.abc import Callable
+from functools import partialmethod
 from typing import Any, Protocol
 
-from coordinator.runtime.faults.errors import FaultError
-from coordinator.runtime.faults.kinds import CONTAINER_ACTIONS
+from coordinator.runtime.faults.kinds import CONTAINER_ACTIONS, Caps
+from coordinator.runtime.faults.values import FaultError
 
 
 class FaultBackend(Protocol):
-    """What applies faults outside the channel model. ``ident`` is what the robot said in
-    its JoinRequest: ``(hostname, pid)``."""
+    """What applies faults outside the channel model: ``kernel()`` says how kernel-layer
+    faults are made here ({"loss": "netem"|"iptables"|None, "delay": "netem"|None}),
+    ``check(kinds)`` raises FaultError at start if it cannot apply those kinds; ``ident`` is
+    what the robot said in its JoinRequest: ``(hostname, pid)``."""
 
     name: str
 
-    def kernel(self) -> dict[str, str | None]:
-        """How kernel-layer faults are made here: {"loss": "netem"|"iptables"|None,
-        "delay": "netem"|None}."""
-        ...
+    def kernel(self) -> Caps: ...
 
-    def check(self, kinds: set[str]) -> None:
-        """Raise FaultError at start if this backend cannot apply ``kinds``."""
-        ...
+    def check(self, kinds: set[str]) -> None: ...
 
     def set_kernel(
         self, robot: int, ident: tuple[str, int], loss: float, delay_ms: float, jitter_ms: float
@@ -45,7 +44,7 @@ class NoBackend:
 
     name = "none"
 
-    def kernel(self) -> dict[str, str | None]:
+    def kernel(self) -> Caps:
         return {"loss": None, "delay": None}
 
     def check(self, kinds: set[str]) -> None:
@@ -59,26 +58,19 @@ class NoBackend:
     def set_kernel(self, robot, ident, loss, delay_ms, jitter_ms) -> str:  # noqa: ANN001
         return "none"
 
-    def _no(self, what: str) -> str:
+    def _no(self, robot: int, ident: tuple[str, int], what: str) -> str:
         raise FaultError(f"{what}: not available without a fault backend")
 
-    def pause(self, robot, ident) -> str:  # noqa: ANN001
-        return self._no("pause")
-
-    def unpause(self, robot, ident) -> str:  # noqa: ANN001
-        return self._no("unpause")
-
-    def kill(self, robot, ident) -> str:  # noqa: ANN001
-        return self._no("kill")
-
-    def restart(self, robot, ident) -> str:  # noqa: ANN001
-        return self._no("restart")
+    pause = partialmethod(_no, what="pause")
+    unpause = partialmethod(_no, what="unpause")
+    kill = partialmethod(_no, what="kill")
+    restart = partialmethod(_no, what="restart")
 
 
 class ProcessBackend:
-    """``swarm run``: the agents are child processes of this one. Pause/unpause are
-    SIGSTOP/SIGCONT, kill is SIGKILL, restart starts a new agent process with the old one's
-    journal directory. No kernel-layer impairment (no network namespace per agent)."""
+    """``swarm run``: the agents are child processes of this one (pause/unpause: SIGSTOP/
+    SIGCONT, kill: SIGKILL, restart: a new agent process on the old one's journal). No
+    kernel layer: the processes share the host's network namespace."""
 
     name = "process"
 
@@ -88,7 +80,7 @@ class ProcessBackend:
         self.procs = procs
         self.respawn = respawn
 
-    def kernel(self) -> dict[str, str | None]:
+    def kernel(self) -> Caps:
         return {"loss": None, "delay": None}
 
     def check(self, kinds: set[str]) -> None:
@@ -103,17 +95,12 @@ class ProcessBackend:
     def set_kernel(self, robot, ident, loss, delay_ms, jitter_ms) -> str:  # noqa: ANN001
         return "not available (processes share the host's network namespace)"
 
-    def _signal(self, ident: tuple[str, int], name: str) -> str:
-        import signal
-
+    def _signal(self, robot: int, ident: tuple[str, int], name: str) -> str:
         self.procs[self._slot(ident)].send_signal(getattr(signal, name))
         return f"{name} pid {ident[1]}"
 
-    def pause(self, robot: int, ident: tuple[str, int]) -> str:
-        return self._signal(ident, "SIGSTOP")
-
-    def unpause(self, robot: int, ident: tuple[str, int]) -> str:
-        return self._signal(ident, "SIGCONT")
+    pause = partialmethod(_signal, name="SIGSTOP")
+    unpause = partialmethod(_signal, name="SIGCONT")
 
     def kill(self, robot: int, ident: tuple[str, int]) -> str:
         p = self.procs[self._slot(ident)]
@@ -122,9 +109,6 @@ class ProcessBackend:
         return f"SIGKILL pid {ident[1]}"
 
     def restart(self, robot: int, ident: tuple[str, int]) -> str:
-        import signal
-        import subprocess
-
         i = self._slot(ident)
         p = self.procs[i]
         if p.poll() is None:

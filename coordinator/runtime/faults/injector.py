@@ -1,6 +1,6 @@
 """The schedule at run time: :class:`FaultInjector` applies and lifts faults at step
-boundaries, each through its kind (:mod:`coordinator.runtime.faults.kinds`), and keeps a
-:class:`Window` per fault for the log and ``results.json``."""
+boundaries, each through its kind, and keeps a :class:`Window` per fault for the log and
+``results.json``."""
 
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from coordinator.runtime.faults.backends import FaultBackend, NoBackend
-from coordinator.runtime.faults.fault import Fault
-from coordinator.runtime.faults.impairments import Impairments
-from coordinator.runtime.faults.schedule import check_schedule, parse_fault
+from coordinator.runtime.faults.schedule import Fault, check_schedule, parse_fault
 
-NO_IMPAIRMENT = (0.0, 0.0, 0.0)
+Link = tuple[float, float, float]  # what a robot's links suffer: loss, delay_ms, jitter_ms
+Groups = tuple[tuple[int, ...], ...]
+NO_IMPAIRMENT: Link = (0.0, 0.0, 0.0)
 
 
 class Hooks(Protocol):
@@ -30,6 +30,35 @@ class Hooks(Protocol):
     def wait_alive(self, robot: int, timeout_s: float) -> bool: ...
 
     def event(self, kind: str, **fields: Any) -> None: ...
+
+
+class Impairments:
+    """What the active faults do to the links at one step, added up by the kinds: per robot
+    the fraction of its packets kept, the delay and jitter added (ms); the partition groups
+    (None: the configured ones)."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.groups: Groups | None = None
+        self.keep = [1.0] * n
+        self.delay = [0.0] * n
+        self.jitter = [0.0] * n
+
+    def lose(self, robots: tuple[int, ...], fraction: float) -> None:
+        for r in robots:
+            self.keep[r] *= 1.0 - fraction
+
+    def hold(self, robots: tuple[int, ...], delay_ms: float, jitter_ms: float) -> None:
+        for r in robots:
+            self.delay[r] += delay_ms
+            self.jitter[r] += jitter_ms
+
+    def loss(self) -> list[float]:
+        return [0.0 if k == 1.0 else 1.0 - k for k in self.keep]
+
+    def by_robot(self) -> dict[int, Link]:
+        loss = self.loss()
+        return {r: (loss[r], self.delay[r], self.jitter[r]) for r in range(self.n)}
 
 
 @dataclass
@@ -73,9 +102,8 @@ class FaultInjector:
         self.windows: list[Window] = [Window(f) for f in faults]
         self._lock = threading.Lock()
         self._manual = 0
-        self._kernel_now: dict[int, tuple[float, float, float]] = {}
-        #: How kernel-layer faults are made ({"loss": ..., "delay": ...}, see FaultBackend).
-        self.caps = self.backend.kernel()
+        self._kernel_now: dict[int, Link] = {}
+        self.caps = self.backend.kernel()  # how kernel-layer faults are made (FaultBackend)
         self._probed = not hasattr(self.backend, "probe")
         self.down: set[int] = set()  # killed or paused robots, by the schedule
         kinds = {f.kind for f in faults}
@@ -103,7 +131,6 @@ class FaultInjector:
             self.windows.append(Window(f))
         return f
 
-    # -------------------------------------------------------------- link state
     def _impairments(self, t: int, layer: str) -> Impairments:
         imp = Impairments(self.n)
         for f in self.faults:
@@ -111,14 +138,10 @@ class FaultInjector:
                 getattr(f.action, layer)(f, imp, self.caps)
         return imp
 
-    def channel(
-        self, t: int
-    ) -> tuple[
-        tuple[tuple[int, ...], ...] | None, list[float], dict[int, tuple[float, float, float]]
-    ]:
+    def channel(self, t: int) -> tuple[Groups | None, list[float], dict[int, Link]]:
         """For step ``t``: the partition groups (None: the configured ones), the per-robot
-        channel loss (N,), and the channel-layer impairments {robot: (loss, delay_ms,
-        jitter_ms)} for ``LinkState.impair``."""
+        channel loss (N,), and the channel-layer impairments of the robots that have any,
+        for ``LinkState.impair``."""
         imp = self._impairments(t, "channel")
         some = {r: v for r, v in imp.by_robot().items() if v != NO_IMPAIRMENT}
         return imp.groups, imp.loss(), some
@@ -204,15 +227,8 @@ class FaultInjector:
             try:
                 how = self.backend.set_kernel(r, ident, *target)
                 self._kernel_now[r] = target
-                hooks.event(
-                    "kernel_impairment",
-                    step=t,
-                    robot=r,
-                    loss=target[0],
-                    delay_ms=target[1],
-                    jitter_ms=target[2],
-                    how=how,
-                )
+                impaired = dict(zip(("loss", "delay_ms", "jitter_ms"), target, strict=True))
+                hooks.event("kernel_impairment", step=t, robot=r, **impaired, how=how)
             except Exception as e:  # noqa: BLE001
                 hooks.event("fault_error", step=t, robot=r, error=f"kernel impairment: {e}")
 

@@ -1,26 +1,290 @@
-"""The registry of fault kinds, and the names and fields derived from it.
-
-Adding a kind: one :class:`~coordinator.runtime.faults.base.FaultKind` subclass and its
-entry in :data:`KINDS` (the order is that of the schedule's error messages).
-"""
+"""The fault kinds, one class each, and their registry :data:`KINDS` (what a kind declares
+and does: ``docs/design/faults.md``). Adding a kind: its class and its entry in ``KINDS``
+(whose order is that of the schedule's error messages)."""
 
 from __future__ import annotations
 
-from coordinator.runtime.faults.base import FaultKind
-from coordinator.runtime.faults.container import Kill, Pause, Restart, Unpause
-from coordinator.runtime.faults.network import Delay, Loss, Partition
+import contextlib
+from typing import TYPE_CHECKING, Any, ClassVar
+
+from coordinator.runtime.faults.values import FaultError, groups, layer, millis, percent, robot_list
+
+if TYPE_CHECKING:
+    from coordinator.runtime.faults.injector import FaultInjector, Hooks, Impairments, Window
+    from coordinator.runtime.faults.schedule import Fault
+
+Caps = dict[str, str | None]
+
+
+class FaultKind:
+    """One kind of fault; the defaults are those of a fault that only changes the links."""
+
+    name: ClassVar[str]  # the action key of its entries: kill in {at: 8, kill: 3}
+    extra: ClassVar[tuple[str, ...]] = ()  # its fields besides at/for/note (and robots)
+    takes_robots: ClassVar[bool] = False  # robots: selects its robots (else its value does)
+    container: ClassVar[bool] = False  # acts on processes or containers: needs a backend
+    instantaneous: ClassVar[bool] = False  # happens at one step: for: is an error
+    exclusive: ClassVar[bool] = False  # one at a time: two of its faults must not overlap
+
+    def parse(self, entry: dict[str, Any], where: str, n: int) -> dict[str, Any]:
+        """The :class:`Fault` fields of an entry (default: its value names the robots)."""
+        return {"robots": robot_list(entry[self.name], f"{where}.{self.name}", n)}
+
+    def from_text(self, text: str) -> Any:
+        """The entry's value from ``swarm fault KIND VALUE`` (default: ids or ``all``)."""
+        return "all" if text == "all" else [int(x) for x in text.split(",") if x.strip()]
+
+    def describe(self, f: Fault) -> dict[str, Any]:
+        """Its own fields in the log and ``results.json``."""
+        return {}
+
+    def channel(self, f: Fault, imp: Impairments, caps: Caps) -> None:
+        """Add what it does, while active, to the channel model's links."""
+
+    def kernel(self, f: Fault, imp: Impairments, caps: Caps) -> None:
+        """Add what it does, while active, in the robots' kernels (netem/iptables)."""
+
+    def how(self, f: Fault, caps: Caps, backend: str) -> dict[str, str]:
+        """How it is made, by layer (``results.json`` ``how``)."""
+        return {}
+
+    def apply(self, inj: FaultInjector, w: Window, t: int, hooks: Hooks) -> None:
+        """At its first step."""
+        w.how |= self.how(w.fault, inj.caps, inj.backend.name)
+        inj.applied(w, t, hooks)
+
+    def lift(self, inj: FaultInjector, w: Window, t: int, hooks: Hooks) -> None:
+        """At the step its ``for`` ends."""
+        inj.lifted(w, t, hooks)
+
+    def finish(self, inj: FaultInjector, w: Window, hooks: Hooks) -> None:
+        """At the end of the run, if it is still in force."""
+
+
+# ----------------------------------------------------------------------------- the links
+
+
+class Impairment(FaultKind):
+    """Loss or delay on the links of ``robots:`` (default all), made where ``layer:`` says."""
+
+    takes_robots = True
+    on_channel_how: ClassVar[str]  # how["channel"] when the channel model makes it
+
+    def parse_value(self, entry: dict[str, Any], where: str) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def add(self, f: Fault, imp: Impairments) -> None:
+        raise NotImplementedError
+
+    def parse(self, entry: dict[str, Any], where: str, n: int) -> dict[str, Any]:
+        kw = self.parse_value(entry, where)
+        kw["robots"] = robot_list(entry.get("robots"), f"{where}.robots", n)
+        if "layer" in entry:
+            kw["layer"] = layer(entry["layer"], f"{where}.layer")
+        return kw
+
+    def from_text(self, text: str) -> Any:
+        return text if text.endswith(("%", "ms", "s")) else float(text)
+
+    def on_channel(self, f: Fault, caps: Caps) -> bool:
+        return f.layer in ("channel", "both")
+
+    def channel(self, f: Fault, imp: Impairments, caps: Caps) -> None:
+        if self.on_channel(f, caps):
+            self.add(f, imp)
+
+    def kernel(self, f: Fault, imp: Impairments, caps: Caps) -> None:
+        if f.layer in ("kernel", "both") and caps.get(self.name):
+            self.add(f, imp)
+
+    def kernel_missing(self, caps: Caps, backend: str) -> str:
+        return f"not available with the {backend} backend"
+
+    def how(self, f: Fault, caps: Caps, backend: str) -> dict[str, str]:
+        how: dict[str, str] = {}
+        if f.layer in ("kernel", "both"):
+            how["kernel"] = caps.get(self.name) or self.kernel_missing(caps, backend)
+        if self.on_channel(f, caps):
+            how["channel"] = self.on_channel_how
+        return how
+
+
+class Loss(Impairment):
+    """``loss: P``: percent of the robots' packets lost."""
+
+    name = "loss"
+    extra = ("layer",)
+    on_channel_how = "transport drops GBP batches (LinkState.impair)"
+
+    def parse_value(self, entry: dict[str, Any], where: str) -> dict[str, Any]:
+        return {"loss": percent(entry["loss"], f"{where}.loss")}
+
+    def describe(self, f: Fault) -> dict[str, Any]:
+        return {"loss_percent": 100.0 * f.loss, "layer": f.layer}
+
+    def add(self, f: Fault, imp: Impairments) -> None:
+        imp.lose(f.robots, f.loss)
+
+
+class Delay(Impairment):
+    """``delay: MS``, ``jitter: MS``: latency added; in the channel model where the kernel
+    has no netem."""
+
+    name = "delay"
+    extra = ("jitter", "layer")
+    on_channel_how = "transport holds GBP batches back (LinkState.impair)"
+
+    def parse_value(self, entry: dict[str, Any], where: str) -> dict[str, Any]:
+        return {
+            "delay_ms": millis(entry["delay"], f"{where}.delay"),
+            "jitter_ms": millis(entry.get("jitter", 0), f"{where}.jitter"),
+        }
+
+    def describe(self, f: Fault) -> dict[str, Any]:
+        return {"delay_ms": f.delay_ms, "jitter_ms": f.jitter_ms, "layer": f.layer}
+
+    def add(self, f: Fault, imp: Impairments) -> None:
+        imp.hold(f.robots, f.delay_ms, f.jitter_ms)
+
+    def on_channel(self, f: Fault, caps: Caps) -> bool:
+        return f.layer == "channel" or (f.layer == "both" and caps.get("delay") is None)
+
+    def kernel_missing(self, caps: Caps, backend: str) -> str:
+        if caps.get("loss") == "iptables":
+            return "not available: this kernel has no netem"
+        return super().kernel_missing(caps, backend)
+
+
+class Partition(FaultKind):
+    """``partition: G``: groups of robots that only hear each other; one at a time."""
+
+    name = "partition"
+    exclusive = True
+
+    def parse(self, entry: dict[str, Any], where: str, n: int) -> dict[str, Any]:
+        g = groups(entry["partition"], f"{where}.partition", n)
+        return {"groups": g, "robots": tuple(sorted(r for grp in g for r in grp))}
+
+    def from_text(self, text: str) -> Any:
+        return str(text)
+
+    def describe(self, f: Fault) -> dict[str, Any]:
+        return {"groups": [list(g) for g in f.groups]}
+
+    def channel(self, f: Fault, imp: Impairments, caps: Caps) -> None:
+        imp.groups = f.groups
+
+    def how(self, f: Fault, caps: Caps, backend: str) -> dict[str, str]:
+        return {"partition": "channel model (LinkState partitions)"}
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+class ContainerFault(FaultKind):
+    """Acts on its robots' processes or containers through the fault backend; by default it
+    takes them down (the coordinator stops waiting for them until they are back)."""
+
+    container = True
+
+    def apply(self, inj: FaultInjector, w: Window, t: int, hooks: Hooks) -> None:
+        for r in w.fault.robots:
+            inj.act(w, t, hooks, r, self.name, stops=True)
+        inj.applied(w, t, hooks)
+
+
+def thaw(inj: FaultInjector, w: Window, t: int, hooks: Hooks, lift: bool) -> None:
+    """Unpause the robots of ``w`` (``lift``: its pause ends, else it is an ``unpause``)."""
+    for r in w.fault.robots:
+        if inj.act(w, t, hooks, r, "unpause"):
+            inj.down.discard(r)
+            hooks.resume(r)
+    (inj.lifted if lift else inj.applied)(w, t, hooks)
+
+
+def start(
+    inj: FaultInjector, w: Window, t: int, hooks: Hooks, wait: bool, timeout_s: float, lift: bool
+) -> None:
+    """(Re)start the robots of ``w`` and, with ``wait``, hold the run until they rejoin
+    (``lift``: its kill ends, else it is a ``restart``)."""
+    started = [r for r in w.fault.robots if inj.act(w, t, hooks, r, "restart")]
+    for r in started:
+        inj.down.discard(r)
+        inj.forget_kernel(r)  # a new container has a clean network namespace
+        hooks.resume(r)
+    back = {r: hooks.wait_alive(r, timeout_s) for r in started} if wait else {}
+    (inj.lifted if lift else inj.applied)(w, t, hooks, rejoined=back)
+    for r, ok in back.items():
+        if not ok:
+            inj.error(w, t, hooks, r, f"step {t}: robot {r} did not rejoin within {timeout_s:g} s")
+
+
+class Pause(ContainerFault):
+    """``pause: R``: freeze robots R; thawed when its ``for`` ends, by an ``unpause``, and at
+    the end of the run."""
+
+    name = "pause"
+
+    def lift(self, inj: FaultInjector, w: Window, t: int, hooks: Hooks) -> None:
+        thaw(inj, w, t, hooks, lift=True)
+
+    def finish(self, inj: FaultInjector, w: Window, hooks: Hooks) -> None:
+        for r in w.fault.robots:  # thawed, so that they can leave
+            ident = hooks.ident(r)
+            if ident is not None:
+                with contextlib.suppress(Exception):
+                    inj.backend.unpause(r, ident)
+
+
+class Unpause(ContainerFault):
+    """``unpause: R``: thaw robots R, ending their open pauses."""
+
+    name = "unpause"
+    instantaneous = True
+
+    def apply(self, inj: FaultInjector, w: Window, t: int, hooks: Hooks) -> None:
+        inj.close_open("pause", w.fault.robots, t, hooks)
+        thaw(inj, w, t, hooks, lift=False)
+
+
+class Kill(ContainerFault):
+    """``kill: R``: kill robots R; restarted when its ``for`` ends (the run waits for them)
+    or by a ``restart``."""
+
+    name = "kill"
+
+    def lift(self, inj: FaultInjector, w: Window, t: int, hooks: Hooks) -> None:
+        start(inj, w, t, hooks, wait=True, timeout_s=120.0, lift=True)
+
+
+class Restart(ContainerFault):
+    """``restart: R``: (re)start robots R, ending their open kills; ``wait:`` holds the run
+    until they are back (``timeout:`` seconds)."""
+
+    name = "restart"
+    extra = ("wait", "timeout")
+    instantaneous = True
+
+    def parse(self, entry: dict[str, Any], where: str, n: int) -> dict[str, Any]:
+        robots = robot_list(entry["restart"], f"{where}.restart", n)
+        w = entry.get("wait", True)
+        if not isinstance(w, bool):
+            raise FaultError(f"{where}.wait: must be true or false, got {w!r}")
+        to = entry.get("timeout", 120.0)
+        if isinstance(to, bool) or not isinstance(to, int | float) or not to > 0:
+            raise FaultError(f"{where}.timeout: must be a number of seconds > 0, got {to!r}")
+        return {"robots": robots, "wait": w, "timeout_s": float(to)}
+
+    def describe(self, f: Fault) -> dict[str, Any]:
+        return {"wait": f.wait}
+
+    def apply(self, inj: FaultInjector, w: Window, t: int, hooks: Hooks) -> None:
+        inj.close_open("kill", w.fault.robots, t, hooks)
+        start(inj, w, t, hooks, wait=w.fault.wait, timeout_s=w.fault.timeout_s, lift=False)
+
 
 KINDS: dict[str, FaultKind] = {
     k.name: k for k in (Loss(), Delay(), Partition(), Pause(), Unpause(), Kill(), Restart())
 }
-
-#: The action keys of a schedule entry.
-ACTIONS = tuple(KINDS)
-#: The fields every entry may have (``robots`` only where the kind takes it).
-COMMON = ("at", "for", "robots", "note")
-#: Each kind's own fields.
-EXTRA = {name: k.extra for name, k in KINDS.items()}
-#: The kinds that act on processes or containers (need a fault backend).
+ACTIONS = tuple(KINDS)  # the action keys of a schedule entry
 CONTAINER_ACTIONS = tuple(name for name, k in KINDS.items() if k.container)
-#: Every field some entry may have.
-FIELDS = frozenset(COMMON).union(*EXTRA.values())

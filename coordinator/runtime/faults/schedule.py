@@ -3,13 +3,55 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from coordinator.runtime.faults.errors import FaultError
-from coordinator.runtime.faults.fault import Fault
-from coordinator.runtime.faults.kinds import ACTIONS, COMMON, EXTRA, FIELDS, KINDS
-from coordinator.runtime.faults.values import is_int
+from coordinator.runtime.faults.kinds import ACTIONS, KINDS, FaultKind
+from coordinator.runtime.faults.values import FaultError, is_int
+
+COMMON = ("at", "for", "robots", "note")  # every entry's fields (robots: where a kind takes it)
+FIELDS = frozenset(COMMON).union(*(k.extra for k in KINDS.values()))  # some entry's fields
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One validated fault. ``start`` is the first step it is active, ``end`` the step it
+    is lifted at (exclusive; None: never, or until an explicit unpause/restart)."""
+
+    index: int
+    kind: str
+    start: int
+    end: int | None
+    robots: tuple[int, ...] = ()
+    loss: float = 0.0  # fraction
+    delay_ms: float = 0.0
+    jitter_ms: float = 0.0
+    layer: str = "both"
+    groups: tuple[tuple[int, ...], ...] = ()
+    wait: bool = True
+    timeout_s: float = 120.0
+    note: str = ""
+    source: str = "schedule"  # schedule | manual
+
+    @property
+    def label(self) -> str:
+        return f"faults[{self.index}]" if self.source == "schedule" else f"manual[{self.index}]"
+
+    @property
+    def action(self) -> FaultKind:
+        """What its kind is and does."""
+        return KINDS[self.kind]
+
+    def active(self, t: int) -> bool:
+        return self.start <= t and (self.end is None or t < self.end)
+
+    def describe(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"id": self.label, "fault": self.kind, "robots": list(self.robots)}
+        d |= self.action.describe(self)
+        if self.note:
+            d["note"] = self.note
+        return d
 
 
 def parse_fault(
@@ -32,7 +74,7 @@ def parse_fault(
             f"{', '.join(acts) if acts else 'none'} (keys: {', '.join(keys)})"
         )
     kind = KINDS[acts[0]]
-    allowed = set(COMMON) | set(EXTRA[kind.name]) | {kind.name}
+    allowed = set(COMMON) | set(kind.extra) | {kind.name}
     if not kind.takes_robots:
         allowed.discard("robots")
     for k in keys:
@@ -53,23 +95,21 @@ def parse_fault(
         raise FaultError(f"{where}.for: must be a number of steps >= 1, got {dur!r}")
     if kind.instantaneous and dur is not None:
         raise FaultError(f"{where}.for: {kind.name} is instantaneous, got for={dur!r}")
-    end = None if dur is None else at + dur
     note = entry.get("note", "")
     if not isinstance(note, str):
         raise FaultError(f"{where}.note: must be text, got {note!r}")
+    end = None if dur is None else at + dur
     return Fault(index=index, kind=kind.name, start=at, end=end, note=note, source=source, **kw)
 
 
 def check_schedule(faults: list[Fault]) -> None:
-    """Cross-entry checks: two faults of a kind that is one at a time (partitions) must not
-    overlap, they would be ambiguous."""
+    """Cross-entry checks: two faults of a kind that is one at a time must not overlap."""
+    inf = float("inf")
     for name in (name for name, k in KINDS.items() if k.exclusive):
         same = [f for f in faults if f.kind == name]
         for i, a in enumerate(same):
             for b in same[i + 1 :]:
-                a_end = a.end if a.end is not None else float("inf")
-                b_end = b.end if b.end is not None else float("inf")
-                if a.start < b_end and b.start < a_end:
+                if a.start < (b.end or inf) and b.start < (a.end or inf):
                     raise FaultError(
                         f"{b.label}.{name}: overlaps {a.label} (steps {a.start}.."
                         f"{'end' if a.end is None else a.end - 1}); one {name} at a time"
@@ -101,17 +141,14 @@ def load_schedule(
     """Read and validate a YAML schedule; FaultError names ``setting`` and the file."""
     import yaml
 
-    p = Path(path)
     where = setting if "=" in setting else f"{setting}={str(path)!r}"
     try:
-        text = p.read_text()
+        text = Path(path).read_text()
     except OSError as e:
         raise FaultError(f"{where}: cannot read the fault schedule ({e.strerror or e})") from None
     try:
-        doc = yaml.safe_load(text)
+        return parse_schedule(yaml.safe_load(text), n, steps)
     except yaml.YAMLError as e:
         raise FaultError(f"{where}: not valid YAML ({e})") from None
-    try:
-        return parse_schedule(doc, n, steps)
     except FaultError as e:
         raise FaultError(f"{where}: {e}") from None

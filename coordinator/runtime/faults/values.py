@@ -1,18 +1,25 @@
-"""The values of a schedule's fields: robot ids, percentages, durations, partition groups,
-layers. Each parser names ``where`` (the entry and field) in its :class:`FaultError`."""
+"""The error of the fault plane, and the parsers of a schedule's field values; each names
+``where`` (the entry and field) in its :class:`FaultError`."""
 
 from __future__ import annotations
 
 import re
 from typing import Any
 
-from coordinator.runtime.faults.errors import FaultError
-
 LAYERS = ("kernel", "channel", "both")
+
+
+class FaultError(ValueError):
+    """A bad fault schedule or fault; the message names the entry, field and value."""
 
 
 def is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
+
+
+def robot_ids(text: str) -> Any:
+    """Robot ids from the command line: ``3``, ``1,2`` or ``all``."""
+    return "all" if text == "all" else [int(x) for x in text.split(",") if x.strip()]
 
 
 def robot_list(v: Any, where: str, n: int, allow_all: bool = True) -> tuple[int, ...]:
