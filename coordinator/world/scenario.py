@@ -29,12 +29,22 @@ class Estimates(NamedTuple):
 class Scenario(Protocol):
     """A world (simulated or replayed) that robots sense."""
 
-    n: int  # robots
-    steps: int  # steps after step 0
-    seed: int
     priors: list[P.Prior]  # what robot i knows when it starts
     window: int | None  # the robots' sliding window (None: none)
     window_prior: str  # what a timestep leaving the window leaves (agent.window)
+
+    @property
+    def n(self) -> int:
+        """Robots."""
+        ...
+
+    @property
+    def steps(self) -> int:
+        """Steps after step 0."""
+        ...
+
+    @property
+    def seed(self) -> int: ...
 
     def advance(self) -> list[P.Sense]:
         """Move to the next step; every robot's sensing there, in robot order."""
