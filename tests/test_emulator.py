@@ -21,6 +21,7 @@ from agent.gbp.settings import GBPSettings
 from agent.session import zenoh_config
 from coordinator.runs.config import RunConfig
 from coordinator.runs.inproc import run_gbp
+from coordinator.runs.observe import Observer
 from coordinator.runtime.launcher import run_emulator
 from coordinator.world.channel import ChannelConfig
 from coordinator.world.simulated import WorldConfig
@@ -191,3 +192,43 @@ def test_malformed_input_is_logged_and_dropped(tmp_path):
                 assert r["reason"] and "key" in r
     assert bad >= 3 * 4  # every agent logged each malformed sample on its keys
     assert_same_estimates(ref.estimates, tmp_path)
+
+
+class Recorder(Observer):
+    """Keeps what a run shows: the config, every iteration's keys, every step's view."""
+
+    def __init__(self) -> None:
+        self.config, self.iterations, self.steps, self.closed = None, [], [], None
+
+    def start(self, config, n):  # noqa: ANN001
+        self.config = (config, n)
+
+    def iteration(self, view):  # noqa: ANN001
+        self.iterations.append((view.step, view.iteration))
+
+    def step(self, view):  # noqa: ANN001
+        self.steps.append(view)
+
+    def close(self, result, truth):  # noqa: ANN001
+        self.closed = (result, truth)
+
+
+def test_an_observer_sees_the_same_run_in_process_and_in_the_emulator(tmp_path):
+    """The observer hook (coordinator/runs/observe.py) is called at the same events with the
+    same estimates whichever way the robots run."""
+    cfg = config(steps=3, iters=4)
+    seen = {"sim": Recorder(), "run": Recorder()}
+    run_gbp(cfg, observer=seen["sim"])
+    run_emulator(cfg, tmp_path, observer=seen["run"])
+    a, b = seen["sim"], seen["run"]
+    assert a.iterations == b.iterations == [(t, k) for t in (1, 2, 3) for k in range(4)]
+    assert [v.step for v in a.steps] == [v.step for v in b.steps] == [1, 2, 3]
+    for va, vb in zip(a.steps, b.steps, strict=True):
+        assert va.robots == vb.robots == list(range(6))
+        for x, y in zip(va.estimates, vb.estimates, strict=True):
+            np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(va.truth.T_WB, vb.truth.T_WB)
+        assert va.metrics == vb.metrics
+        assert va.info is not None and va.info.shape == (6, 6, 6)
+    assert a.config[1] == b.config[1] == 6
+    assert a.closed[0].final == b.closed[0].final

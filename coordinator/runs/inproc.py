@@ -18,12 +18,14 @@ import numpy as np
 
 import protocol as P
 from agent import window
+from agent.gbp import keys as K
 from agent.gbp.graph import FactorGraph, IterStats
 from agent.gbp.settings import GBPSettings
 from agent.robot import Robot
 from coordinator.runs import schedule as S
 from coordinator.runs.config import RunConfig
 from coordinator.runs.metrics import metrics
+from coordinator.runs.observe import IterationView, Observer, StepView
 from coordinator.runs.result import Metrics, RunResult
 from coordinator.world.channel import Channel
 from coordinator.world.scenario import Estimates, Scenario, dead_reckoning
@@ -83,6 +85,27 @@ class Swarm:
     def initial(self) -> Estimates:
         return dead_reckoning(self.scenario.priors, self.sensing)
 
+    def view(self, step: int, up: np.ndarray, m: Metrics) -> StepView:
+        """What an observer is shown after ``step``."""
+        return StepView(
+            step=step,
+            robots=[r.id for r in self.robots],
+            estimates=self.estimates(),
+            truth=self.scenario.truth(),
+            sensing=self.sensing[-1] if self.sensing else [],
+            up=up.copy(),
+            metrics=m,
+            info=self.pose_info(),
+        )
+
+    def pose_info(self) -> np.ndarray:
+        """Each robot's belief information of its current pose, (N, d, d)."""
+        out = []
+        for r in self.robots:
+            vs = self.graph.vars[r.group.name]
+            out.append(vs.t["b_lam"][vs.index[K.var_key(K.V_T_WB, r.id, r.t)]])
+        return np.stack(out)
+
 
 @dataclass
 class IterationInfo:
@@ -116,9 +139,10 @@ def run_schedule(
     channel: Channel,
     progress: Callable[[int, int], None] | None = None,
     on_iteration: Callable[[IterationInfo], None] | None = None,
+    observer: Observer | None = None,
 ) -> tuple[list[dict[str, Any]], Counters]:
     """Play ``sched`` on ``swarm``; returns the history (metrics at every ``StepDone``)
-    and the counters."""
+    and the counters. ``observer`` sees every iteration and step."""
     history: list[dict[str, Any]] = []
     c = Counters()
     count, total = 0, sched.total_iterations
@@ -138,12 +162,16 @@ def run_schedule(
             count += 1
             if on_iteration is not None:
                 on_iteration(IterationInfo(ev.step, ev.iteration, count, st, swarm))
+            if observer is not None:
+                observer.iteration(IterationView(ev.step, ev.iteration, st.energy, st.max_lambda))
             if progress is not None:
                 progress(count, total)
         elif isinstance(ev, S.StepDone):
             size = graph.size()
             c.max_size = {k: max(v, size[k]) for k, v in c.max_size.items()}
             history.append({"step": ev.step, "metrics": swarm.metrics()})
+            if observer is not None:
+                observer.step(swarm.view(ev.step, channel.up, history[-1]["metrics"]))
     return history, c
 
 
@@ -162,6 +190,7 @@ def run_gbp(
     on_iteration: Callable[[IterationInfo], None] | None = None,
     batch: bool = False,
     batch_iters: int | None = None,
+    observer: Observer | None = None,
 ) -> RunResult:
     """The paper's incremental GBP on the simulated world, in process.
 
@@ -179,13 +208,15 @@ def run_gbp(
         batch_iters=batch_iters,
     )
     channel = Channel(cfg.channel)
-    history, c = run_schedule(swarm, sched, channel, progress, on_iteration)
-    gt = swarm.scenario.truth()
     config = cfg.to_dict()
     if batch:
         config |= {"schedule": "batch", "batch_iters": sched.total_iterations}
+    if observer is not None:
+        observer.start(config, swarm.scenario.n)
+    history, c = run_schedule(swarm, sched, channel, progress, on_iteration, observer)
+    gt = swarm.scenario.truth()
     est = swarm.estimates()
-    return RunResult(
+    res = RunResult(
         config=config,
         initial=metrics(*swarm.initial(), *gt),
         final=metrics(*est, *gt),
@@ -198,3 +229,6 @@ def run_gbp(
         },
         estimates=est,
     )
+    if observer is not None:
+        observer.close(res, gt)
+    return res

@@ -19,6 +19,7 @@ from agent.lie import SE2
 from coordinator.runs import schedule as S
 from coordinator.runs.inproc import Swarm, run_schedule
 from coordinator.runs.metrics import metrics
+from coordinator.runs.observe import Observer
 from coordinator.runs.result import RunResult
 from coordinator.world.channel import Channel, ChannelConfig
 from coordinator.world.datasets.mrclam import PlanarDataset
@@ -99,20 +100,27 @@ def run_inproc(
     cfg: MrclamConfig,
     ds: PlanarDataset | None = None,
     progress: Callable[[int, int], None] | None = None,
+    observer: Observer | None = None,
 ) -> RunResult:
     """All robots in this process, one shared graph, remote edges through the channel."""
     t0 = time.perf_counter()
     sc = MrclamScenario(load(cfg) if ds is None else ds, cfg)
     swarm = Swarm.of(sc, cfg.settings)
     sched = S.Schedule(sc.steps, cfg.settings.iters_per_step, window=sc.window)
-    history, c = run_schedule(swarm, sched, Channel(ChannelConfig(seed=cfg.seed)), progress)
+    if observer is not None:
+        observer.start(cfg.to_dict(), sc.n)
+    channel = Channel(ChannelConfig(seed=cfg.seed))
+    history, c = run_schedule(swarm, sched, channel, progress, observer=observer)
     traffic = {
         "inter_robot_messages_delivered": c.delivered,
         "max_lambda": c.max_lambda,
         **{f"max_graph_{k}": v for k, v in c.max_size.items()},
     }
     wall = time.perf_counter() - t0
-    return result(cfg, sc, swarm.estimates(), swarm.initial(), history, wall, traffic, "inproc")
+    res = result(cfg, sc, swarm.estimates(), swarm.initial(), history, wall, traffic, "inproc")
+    if observer is not None:
+        observer.close(res, sc.truth())
+    return res
 
 
 # ------------------------------------------------------------------------------ outputs

@@ -39,6 +39,7 @@ from agent.transport import link_loss
 from coordinator.runs import schedule as S
 from coordinator.runs.config import RunConfig
 from coordinator.runs.metrics import metrics, pose_rmse
+from coordinator.runs.observe import IterationView, Observer, StepView
 from coordinator.runs.result import RunResult
 from coordinator.runtime.faults import FaultError, FaultInjector
 from coordinator.world.channel import Channel, delivered
@@ -78,6 +79,7 @@ class Coordinator:
         progress: Callable[[str, int, int], None] | None = None,
         scenario: Scenario | None = None,
         faults: FaultInjector | None = None,
+        observer: Observer | None = None,
     ) -> None:
         """``scenario``: what to play (default: the simulated world of ``cfg.world``), e.g.
         the MR.CLAM replay (:class:`coordinator.world.mrclam.MrclamScenario`)."""
@@ -102,6 +104,7 @@ class Coordinator:
         self._handles: list[Any] = []
         self.instance = uuid.uuid4().hex[:12]  # this run's identity (journals check it)
         self.faults = faults if faults is not None else FaultInjector([], self.n)
+        self.observer = observer or Observer()
         self.suspended: set[int] = set()  # paused or killed by a fault: not waited for
         self.sensing_log: list[list[P.Sense]] = []
         self.rejoins: list[dict[str, Any]] = []
@@ -235,7 +238,7 @@ class Coordinator:
                 slot.joined_at = time.time()
                 back = slot.ever_alive
                 slot.ever_alive = True
-                self.log.event("robot_up", robot=rid, step=self.step, rejoin=back)
+                self.event("robot_up", robot=rid, step=self.step, rejoin=back)
                 if back:
                     self.rejoins.append({"robot": rid, "step": self.step, "t": time.time()})
                 if self.sensing_log and rid not in self.suspended:
@@ -246,7 +249,7 @@ class Coordinator:
                 with self._lock:
                     self._assigned.pop(rid, None)
                 self.left.append({"robot": rid, "step": self.step, "t": time.time()})
-                self.log.event("robot_lost", robot=rid, step=self.step)
+                self.event("robot_lost", robot=rid, step=self.step)
             return None
         key, data = val
         try:
@@ -301,7 +304,9 @@ class Coordinator:
         return True
 
     def event(self, kind: str, **fields: Any) -> None:
+        """Log an event (the fault injector's, a robot lost or back) and show it."""
         self.log.event(kind, **fields)
+        self.observer.event(int(fields.get("step", self.step)), kind, fields)
 
     def _put(self, key: str, msg: Any) -> None:
         self.session.put(key, P.encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -325,6 +330,7 @@ class Coordinator:
         """Wait for the reports of (t, k); returns the robots that reported."""
         waiting = set(self.live()) if participants is None else set(participants) & set(self.live())
         reported: set[int] = set()
+        energy, max_lambda = 0.0, 0.0
         deadline = time.monotonic() + self.report_timeout_s
         while waiting:
             try:
@@ -343,6 +349,9 @@ class Coordinator:
             self._record(rep)
             waiting.discard(rep.robot)
             reported.add(rep.robot)
+            energy += rep.stats.energy
+            max_lambda = max(max_lambda, rep.stats.max_lambda)
+        self.observer.iteration(IterationView(t, k, energy, max_lambda))
         return reported
 
     def _open(self) -> None:
@@ -361,6 +370,7 @@ class Coordinator:
         self._open()
         t_start = time.perf_counter()
         self.log.event("start", config=self.cfg.to_dict(), run=self.run)
+        self.observer.start(self.cfg.to_dict() | {"backend": "zenoh"}, self.n)
         self.wait_for_joins()
         self.log.event("all_joined", robots=self.live())
         t_joined = time.perf_counter()
@@ -451,6 +461,20 @@ class Coordinator:
     def _step_done(self, t: int, history: list[dict[str, Any]]) -> None:
         history.append({"step": t, "metrics": self._metrics(t)})
         self.log.event("step_done", step=t, metrics=history[-1]["metrics"], live=self.live())
+        robots = self._complete(t)
+        if robots:
+            gT, gS, gM = self.world.truth()
+            self.observer.step(
+                StepView(
+                    step=t,
+                    robots=robots,
+                    estimates=Estimates(*self._estimate_arrays(robots)),
+                    truth=Estimates(gT[robots, : t + 1], gS[robots], gM[robots]),
+                    sensing=self.sensing_log[t - 1],
+                    up=self.channel.up.copy(),
+                    metrics=history[-1]["metrics"],
+                )
+            )
 
     def run_lockstep(self) -> list[dict[str, Any]]:
         """The schedule's events over Zenoh: ``Iterate`` names, per robot, the senders whose
@@ -537,6 +561,7 @@ class Coordinator:
         )
         self._save_estimates()
         self.log.event("done", wall_s=res.wall_s, final=res.final, mode=mode)
+        self.observer.close(res, gt)
         return res
 
     def _expect(self, live, reported, nbrs, up, robot_loss, t, k) -> dict[int, list[int]]:  # noqa: ANN001

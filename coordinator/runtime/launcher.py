@@ -29,6 +29,7 @@ import zenoh
 
 from agent.session import zenoh_config
 from coordinator.runs.config import RunConfig
+from coordinator.runs.observe import Observer
 from coordinator.runs.result import RunResult
 from coordinator.runtime.coordinator import Coordinator
 from coordinator.world.channel import ChannelConfig
@@ -164,6 +165,7 @@ def run_emulator(
     faults: list[Any] | None = None,
     journal: bool | None = None,
     spawn: str | None = None,
+    observer: Observer | None = None,
 ) -> RunResult:
     """Run coordinator + N agent processes; returns the results (schema of ``swarm sim``).
 
@@ -195,7 +197,14 @@ def run_emulator(
     )
     injector = FaultInjector(list(faults or []), n, backend)
     coord = Coordinator(
-        cfg, session, run, out_dir, progress=progress, scenario=scenario, faults=injector
+        cfg,
+        session,
+        run,
+        out_dir,
+        progress=progress,
+        scenario=scenario,
+        faults=injector,
+        observer=observer,
     )
     try:
         procs.extend(
@@ -227,6 +236,7 @@ def run_mrclam(
     out_dir: Path,
     ds: Any = None,
     progress: Callable[[str, int, int], None] | None = None,
+    observer: Observer | None = None,
 ) -> RunResult:
     """MR.CLAM with one ``swarm-agent`` process per robot and this process as coordinator
     (lockstep); the results of :func:`coordinator.runs.mrclam.run_inproc`."""
@@ -240,7 +250,7 @@ def run_mrclam(
         gbp=cfg.settings,
         channel=ChannelConfig(seed=cfg.seed),
     )
-    res = run_emulator(run_cfg, out_dir, progress=progress, scenario=sc)
+    res = run_emulator(run_cfg, out_dir, progress=progress, scenario=sc, observer=observer)
     if res.estimates is None:
         missing = [r for r in range(sc.n) if str(r) not in res.extra["per_robot_final"]]
         raise RuntimeError(f"robots {missing} reported no estimates (see {out_dir / 'logs'})")
