@@ -27,6 +27,7 @@ x-agent: &agent
   image: *image
   command: ["swarm-agent"]
   cap_add: [NET_ADMIN]
+  extra_hosts: ["host.docker.internal:host-gateway"]
   volumes:
     - ${GBP_SWARM_RUNS:-./runs}:/runs
     - /journal
@@ -85,7 +86,10 @@ services:
       SWARM_RATE:
       SWARM_JOIN_TIMEOUT:
       SWARM_REPORT_TIMEOUT:
+      SWARM_RERUN_CONNECT:
+      SWARM_RERUN_SAVE:
     networks: [site_a]
+    extra_hosts: ["host.docker.internal:host-gateway"]
     volumes:
       - ${GBP_SWARM_RUNS:-./runs}:/runs
       - ${GBP_SWARM_FAULTS:-./faults}:/faults:ro

@@ -81,7 +81,10 @@ services:
       SWARM_RATE:
       SWARM_JOIN_TIMEOUT:
       SWARM_REPORT_TIMEOUT:
+      SWARM_RERUN_CONNECT:    # the live view (docs/design/view.md)
+      SWARM_RERUN_SAVE:
     networks: [swarm]
+    extra_hosts: ["host.docker.internal:host-gateway"]   # a viewer on the host (--rerun)
     volumes:
       - ${GBP_SWARM_RUNS:-./runs}:/runs
       - ${GBP_SWARM_FAULTS:-./faults}:/faults:ro
@@ -107,6 +110,7 @@ services:
     cap_add:
       - NET_ADMIN     # netem/iptables inside the robot's own network namespace
     networks: [swarm]
+    extra_hosts: ["host.docker.internal:host-gateway"]
     volumes:
       - ${GBP_SWARM_RUNS:-./runs}:/runs
       - /journal      # anonymous, one per container: a restarted container finds its journal

@@ -1,9 +1,13 @@
-"""``SWARM_*`` environment variables: the settings of containers (compose, stack).
+"""The command-line conventions of every program of the swarm (:class:`ArgumentParser`:
+no prefix matching, each option's help with its default) and the ``SWARM_*`` environment
+variables, the settings of containers (compose, stack).
 
-Every process accepts its command-line options from the environment as well:
-``--comm-loss 0.5`` is ``SWARM_COMM_LOSS=0.5``. A variable that names no option of any
-process of the swarm fails at start, naming the variable and its value, and so does a
-value that does not parse.
+Only the container entry points read ``SWARM_*``: ``swarm coordinator`` and ``swarm-agent``
+take every command-line option from the environment as well (``--comm-loss 0.5`` is
+``SWARM_COMM_LOSS=0.5``); a variable that names no option of any process of the swarm fails
+at start, naming the variable and its value, and so does a value that does not parse. The
+other commands do not read them (``swarm fault`` only ``SWARM_RUN`` and ``SWARM_ROUTER``, for
+use in the coordinator's container).
 """
 
 from __future__ import annotations
@@ -11,6 +15,58 @@ from __future__ import annotations
 import argparse
 import os
 from collections.abc import Mapping
+from typing import Any
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Appends ``(default: X)`` to the help of every option that takes a value or is a
+    switch, unless its help already says its default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if (
+            not action.option_strings
+            or action.default is argparse.SUPPRESS
+            or action.nargs == 0
+            and not isinstance(action.default, bool)
+            or "(default" in text
+        ):
+            return action.help
+        return f"{text} (default: {show_default(action.default)})".lstrip()
+
+
+def show_default(value: Any) -> str:
+    """A default as the help shows it (``%`` escaped for argparse)."""
+    if value is None or value == [] or value == ():
+        shown = "none"
+    elif isinstance(value, list | tuple):
+        shown = ",".join(str(v) for v in value)
+    else:
+        shown = str(value)
+    return shown.replace("%", "%%")
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` with the swarm's conventions: no prefix matching of long
+    options (``--robot 8`` is an error, not ``--robots 8``) and the :class:`HelpFormatter`;
+    its subcommands' parsers are of this class too."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def version() -> str:
+    """The installed gbp-swarm's version."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("gbp-swarm")
+    except PackageNotFoundError:  # pragma: no cover - running from a bare source tree
+        return "unknown"
+
 
 #: Every SWARM_* variable some process of the swarm reads.
 KNOWN = {
@@ -49,12 +105,19 @@ KNOWN = {
     "SWARM_RATE",
     "SWARM_REPORT_TIMEOUT",
     "SWARM_FAULT_BACKEND",
+    "SWARM_CONFIG",
 }
 
 
-#: Environment that keeps numpy's BLAS to one thread (set before numpy loads): one agent per
-#: process, many processes per core.
-ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+#: Environment that keeps numpy's BLAS and numba's parallel kernels to one thread (set before
+#: numpy and numba load): one agent per process, many processes per core, and a fork server
+#: that never starts a thread pool before it forks.
+ONE_THREAD = {
+    "OPENBLAS_NUM_THREADS": "1",
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": "1",
+}
 
 
 class EnvError(ValueError):
@@ -107,12 +170,16 @@ def apply_env_defaults(
 
 
 def source(
-    flag: str, dest: str, value: object, applied: Mapping[str, tuple[str, str, object]] | None
+    flag: str,
+    dest: str,
+    value: object,
+    applied: Mapping[str, tuple[str, str | None, object]] | None,
 ) -> str:
     """How to name a setting in an error message: ``SWARM_X='raw' (--x)`` when its value
-    came from the environment, else ``--x``."""
+    came from the environment, ``--config 'f.yaml': x: value (--x)`` when it came from a
+    scenario file (an entry whose raw value is None), else ``--x``."""
     if applied and dest in applied:
         name, raw, parsed = applied[dest]
         if parsed == value:
-            return f"{name}={raw!r} ({flag})"
+            return f"{name} ({flag})" if raw is None else f"{name}={raw!r} ({flag})"
     return flag

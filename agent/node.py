@@ -23,7 +23,6 @@ Every event goes to this robot's JSON-lines log.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import os
 import queue
@@ -40,7 +39,14 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import zenoh  # noqa: E402
 
 import protocol as P  # noqa: E402
-from agent.envsettings import EnvError, apply_env_defaults, check_unknown, source  # noqa: E402
+from agent.envsettings import (  # noqa: E402
+    ArgumentParser,
+    EnvError,
+    apply_env_defaults,
+    check_unknown,
+    source,
+    version,
+)
 from agent.exchange import incoming, neighbours, outgoing  # noqa: E402
 from agent.gbp.settings import GBPSettings  # noqa: E402
 from agent.journal import Journal, JournalState, RestoreError, restore  # noqa: E402
@@ -59,6 +65,7 @@ from agent.transport import (  # noqa: E402
     PeerCounts,
     payload_bytes,
 )
+from agent.view import View, open_view  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -140,6 +147,7 @@ class Agent:
         self.delay_line: DelayLine | None = None
         self.restored_from: int | None = None
         self._beat_at = 0.0
+        self.view: View = View()  # the live view of its belief, if the coordinator asks
 
     def beat(self) -> None:
         """Touch the health file (at most every 2 s): proof that the main loop runs."""
@@ -230,6 +238,7 @@ class Agent:
             window=robot.get("window"),
             window_prior=robot.get("window_prior", "joint"),
         )
+        self.view = open_view(rep.settings.get("view"), self.id, self.iters_per_step, self.log)
         instance = str(control.get("instance", ""))
         restored = self._restore(rep, instance)
         self.pub_state = self.session.declare_publisher(
@@ -517,7 +526,10 @@ class Agent:
         fields."""
         r = self.robot
         assert r is not None and self.id is not None
-        est = {"T_WB": r.T_WB(), "T_BS": r.T_BS(), "t_BM": r.t_BM()} if final else None
+        est = None
+        if final:
+            est = {"T_WB": r.T_WB(), "T_BS": r.T_BS(), "t_BM": r.t_BM()}
+            est["T_WB_info"] = r.pose_info()  # the current pose's belief, for the observers
         if final and self.journal is not None:
             self.journal.save_state(r)
         sm, sb, dr, pl, _ = sent if sent is not None else (0, 0, 0, 0, {})
@@ -535,6 +547,7 @@ class Agent:
         self.pub_state.put(
             P.encode(P.StateReport(robot=self.id, step=t, iteration=k, stats=stats, estimates=est))
         )
+        self.view.report(r, t, k, st, final)
         if st is None:
             return
         fields: dict[str, Any] = {
@@ -553,6 +566,7 @@ class Agent:
         try:
             if self.delay_line is not None:
                 self.delay_line.close()
+            self.view.close()
             if self.id is not None:
                 self.pub_state.put(P.encode(P.Bye(robot=self.id, reason=reason)))
                 rss_mb = peak_rss_mb()
@@ -572,28 +586,54 @@ class Agent:
 
 def parse_args(argv: list[str] | None) -> AgentConfig:
     env = os.environ
-    p = argparse.ArgumentParser(prog="swarm-agent", description="one robot of the swarm")
-    p.add_argument("--run", default="default")
-    p.add_argument("--mode", default="client", choices=["peer", "client"])
+    p = ArgumentParser(
+        prog="swarm-agent",
+        description="one robot of the swarm; every option is also a SWARM_* environment "
+        "variable (--join-timeout: SWARM_JOIN_TIMEOUT)",
+    )
+    p.add_argument("--version", action="version", version=f"%(prog)s (gbp-swarm) {version()}")
+    p.add_argument("--run", default="default", help="the run's name (its Zenoh keys)")
+    p.add_argument(
+        "--mode", default="client", choices=["peer", "client"], help="Zenoh session mode"
+    )
     p.add_argument(
         "--connect",
         action="append",
         default=None,
-        help="Zenoh endpoint to connect to (repeatable; env SWARM_CONNECT or SWARM_ROUTER, "
-        "comma-separated)",
+        help="Zenoh endpoint to connect to, repeatable (env SWARM_CONNECT or SWARM_ROUTER, "
+        "comma-separated) (default: tcp/127.0.0.1:7447)",
     )
-    p.add_argument("--listen", action="append", default=None)
-    p.add_argument("--log-dir", type=Path, default=None)
-    p.add_argument("--journal-dir", type=Path, default=None)
-    p.add_argument("--want-id", type=int, default=None)
-    p.add_argument("--join-timeout", type=float, default=60.0)
-    p.add_argument("--batch-timeout", type=float, default=30.0)
+    p.add_argument(
+        "--listen", action="append", default=None, help="Zenoh endpoint to listen on (repeatable)"
+    )
+    p.add_argument(
+        "--log-dir",
+        type=Path,
+        default=None,
+        help="folder of its agent-<id>.jsonl log (default: $SWARM_OUT/<run>/logs, else none)",
+    )
+    p.add_argument("--journal-dir", type=Path, default=None, help="its journal, to restart from")
+    p.add_argument(
+        "--want-id",
+        type=int,
+        default=None,
+        help="ask for this robot id [integer] (default: none, any free one)",
+    )
+    p.add_argument(
+        "--join-timeout", type=float, default=60.0, help="wait for the coordinator's id [s]"
+    )
+    p.add_argument(
+        "--batch-timeout",
+        type=float,
+        default=30.0,
+        help="wait for a peer's batch before it counts as lost [s]",
+    )
     p.add_argument("--router-timeout", type=float, default=30.0, help=ROUTER_TIMEOUT_HELP)
     p.add_argument(
         "--health-file",
         type=Path,
         default=None,
-        help="a file the main loop touches every few seconds (health checks)",
+        help="a file the main loop touches every few seconds, for health checks",
     )
     try:
         check_unknown(env)

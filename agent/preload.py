@@ -4,9 +4,9 @@ runs and loads the cached kernels, once for all the agents forked from it."""
 
 import os
 
-from agent.envsettings import ONE_BLAS_THREAD
+from agent.envsettings import ONE_THREAD
 
-os.environ.update(ONE_BLAS_THREAD)
+os.environ.update(ONE_THREAD)
 
 import agent.node  # noqa: E402, F401
 from agent.warmup import main as _warm  # noqa: E402

@@ -99,6 +99,12 @@ class Robot:
     def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.T_WB(), self.T_BS(), self.t_BM()
 
+    def pose_info(self) -> np.ndarray:
+        """The belief's information (d, d) of the current pose ``T_WB[t]``, in its tangent
+        space (right perturbation, [translation, rotation])."""
+        vs = self.graph.vars[self.group.name]
+        return vs.t["b_lam"][vs.index[K.var_key(K.V_T_WB, self.id, self.t)]].copy()
+
     # ---------------------------------------------------------------- sensing
     def sense(self, msg: P.Sense) -> None:
         """Grow the graph with one step's measurements, then slide the window. Every part of

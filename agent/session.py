@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from typing import Any
 
 MODES = ("peer", "client", "router")
-ROUTER_TIMEOUT_HELP = "seconds to wait for the router's port to accept connections before failing"
+ROUTER_TIMEOUT_HELP = "wait for the router's port to accept connections before failing [s]"
 
 
 def config_dict(

@@ -29,7 +29,7 @@ PARTS = ("gbp", "outgoing", "encode", "decode", "incoming")
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser()
+    p = argparse.ArgumentParser(allow_abbrev=False)
     p.add_argument("--robots", type=int, default=64)
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--iters", type=int, default=30)

@@ -24,7 +24,7 @@ from experiments.common import make_config
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser()
+    p = argparse.ArgumentParser(allow_abbrev=False)
     p.add_argument("--robots", type=int, default=16)
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--iters", type=int, default=30)

@@ -20,8 +20,11 @@
 # Any base must have CPython 3.11 (the wheels are cp311).
 #
 # Environment: PYTHON (host python for pip, default python3), DEBIAN_MIRROR (override the
-# mirror read from apt's sources), PULL_TIMEOUT (seconds for the registry probe, default 60).
+# mirror read from apt's sources), PULL_TIMEOUT (seconds for the registry probe, default 60),
+# EXTRAS (the project's extras in the image, default lm; lm,view adds rerun-sdk for the live
+# view of compose runs, about 700 MB more).
 set -euo pipefail
+EXTRAS=${EXTRAS:-lm}
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 BUILD="$ROOT/docker/.build"
@@ -266,7 +269,7 @@ list_sources() {
 }
 mapfile -t src_files < <(list_sources)
 src_stamp=$( (cd "$ROOT" && printf '%s\n' "${src_files[@]}" && cat -- "${src_files[@]}") | sha)
-deps_stamp=$( (cat "$ROOT/constraints.txt" "$ROOT/pyproject.toml"; echo "$py_impl $py_ver $arch") | sha)
+deps_stamp=$( (cat "$ROOT/constraints.txt" "$ROOT/pyproject.toml"; echo "$py_impl $py_ver $arch $EXTRAS") | sha)
 
 if [[ $py_impl == cpython && $py_ver == 3.11 ]]; then
     cross=()
@@ -294,10 +297,10 @@ if [[ $(cat "$WHEELS/.stamp" 2>/dev/null) != "$deps_stamp" ]]; then
     rm -rf "$WHEELS"; mkdir -p "$WHEELS"
     if ((${#cross[@]})); then
         "$PY" -m pip download -q --only-binary=:all: "${cross[@]}" --dest "$WHEELS" \
-            -c "$ROOT/constraints.txt" "${proj_whl}[lm]" >&2
+            -c "$ROOT/constraints.txt" "${proj_whl}[$EXTRAS]" >&2
     else
         "$PY" -m pip wheel -q --only-binary=:all: --wheel-dir "$WHEELS" \
-            -c "$ROOT/constraints.txt" "${proj_whl}[lm]" >&2
+            -c "$ROOT/constraints.txt" "${proj_whl}[$EXTRAS]" >&2
     fi
     echo "$deps_stamp" >"$WHEELS/.stamp"
     did+=("dependencies fetched")

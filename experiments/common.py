@@ -76,6 +76,7 @@ def parser(
         prog=f"python -m experiments.{name}",
         description=(doc or "").strip().splitlines()[0] if doc else None,
         formatter_class=argparse.RawDescriptionHelpFormatter,
+        allow_abbrev=False,
     )
     p.add_argument("--quick", action="store_true", help=quick)
     p.add_argument(
@@ -103,6 +104,12 @@ def parse(
     ``--quick``, else ``full``), and send quick runs to ``DEFAULT_OUT / "quick"`` unless
     ``--out`` is given."""
     args = p.parse_args(argv)
+    from coordinator.cli.extras import MissingExtraError, require
+
+    try:
+        require("viz", p.prog)  # the figures
+    except MissingExtraError as e:
+        p.exit(2, f"{p.prog}: {e}\n")
     for k, v in (quick if args.quick else full).items():
         if getattr(args, k) is None:
             setattr(args, k, v)

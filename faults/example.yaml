@@ -4,7 +4,7 @@
 # Steps count from 1; a fault with `for: N` is active at steps at..at+N-1 and lifted at
 # the start of step at+N. See docs/design/faults.md and docs/compose.md.
 faults:
-  - {at: 2, for: 3, loss: 30, robots: [0, 1, 2]}          # 30 % loss on three robots
+  - {at: 2, for: 3, loss: 0.3, robots: [0, 1, 2]}         # 30 % loss on three robots
   - {at: 3, for: 4, delay: 40, jitter: 10, robots: [4]}   # 40 +- 10 ms on robot 4
   - {at: 5, for: 3, partition: [[0, 1, 2, 3], [4, 5, 6, 7]], note: "two valleys"}
   - {at: 6, for: 2, pause: 6}                             # frozen for two steps

@@ -596,12 +596,15 @@ KNOWN_ESTIMATES: dict[str, ArraySpec] = {
     "T_WB": ArraySpec("T_WB", ((None, 4, 4), (None, 3, 3)), pose=True),
     "T_BS": ArraySpec("T_BS", ((4, 4), (3, 3)), pose=True),
     "t_BM": ArraySpec("t_BM", ((3,), (2,))),
+    # the belief's information of the current pose T_WB[t] in its tangent space
+    "T_WB_info": ArraySpec("T_WB_info", ((6, 6), (3, 3))),
 }
 
 
 class StateReport(MessageBase):
     """Robot to coordinator (``robot/<id>/state``): iteration report, with estimates when
-    asked for (``T_WB`` (T+1, 4, 4), ``T_BS`` (4, 4), ``t_BM`` (3,), or planar)."""
+    asked for (``T_WB`` (T+1, 4, 4), ``T_BS`` (4, 4), ``t_BM`` (3,), or planar; and
+    ``T_WB_info`` (6, 6), the belief's information of the current pose)."""
 
     key = "state"
     key_robot = "robot"

@@ -95,7 +95,7 @@ def test_acceptance_run_with_faults(tmp_path: Path) -> None:
     # the fault windows
     by = {f["kind"]: f for f in res["faults"]}
     loss, part, kill, restart = by["loss"], by["partition"], by["kill"], by["restart"]
-    assert (loss["from_step"], loss["to_step"], loss["loss_percent"]) == (2, 6, 50.0)
+    assert (loss["from_step"], loss["to_step"], loss["loss"]) == (2, 6, 0.5)
     assert loss["robots"] == list(range(8))
     assert loss["how"]["kernel"] in ("iptables", "netem")  # real packet drops in the agents
     assert (part["from_step"], part["to_step"]) == (4, 8)
@@ -117,16 +117,16 @@ def test_acceptance_run_with_faults(tmp_path: Path) -> None:
     logs = agent_logs(out)
     assert len(logs) == 8
     for recs in logs:
-        assert recs[-1]["kind"] == "bye"
-    r3 = next(recs for recs in logs if recs[0]["robot"] == 3)
-    joined = [e for e in r3 if e["kind"] == "joined"]
+        assert recs[-1]["event"] == "bye"
+    r3 = next(recs for recs in logs if recs[0]["fields"]["robot"] == 3)
+    joined = [e["fields"] for e in r3 if e["event"] == "joined"]
     assert len(joined) == 2 and joined[1]["restored"]["step"] == 7  # from its journal
     coord = [json.loads(x) for x in (out / "coordinator.jsonl").read_text().splitlines()]
-    assert coord[-1]["kind"] == "done"
-    hosts = {e["robot"]: e["hostname"] for e in coord if e["kind"] == "join"}
+    assert coord[-1]["event"] == "done"
+    hosts = {e["fields"]["robot"]: e["fields"]["hostname"] for e in coord if e["event"] == "join"}
     assert len(hosts) == 8  # robot id -> container, from the join events
-    applied = [e for e in coord if e["kind"] in ("fault_applied", "fault_lifted")]
-    assert {(e["kind"], e["fault"], e["step"]) for e in applied} >= {
+    applied = [e for e in coord if e["event"] in ("fault_applied", "fault_lifted")]
+    assert {(e["event"], e["fields"]["fault"], e["fields"]["step"]) for e in applied} >= {
         ("fault_applied", "loss", 2),
         ("fault_lifted", "loss", 7),
         ("fault_applied", "partition", 4),

@@ -91,6 +91,10 @@ def test_emulator_equals_in_process(tmp_path, case):
         assert ref.traffic["pairs_ever_in_range"] < 1.0
 
 
+#: Every log line's keys (agent.jsonlog's schema).
+LOG_KEYS = {"time", "source", "pid", "level", "event", "fields"}
+
+
 def test_logs_are_complete_json_lines(tmp_path):
     cfg = config(n=4, steps=3, iters=5)
     res = run_emulator(cfg, tmp_path)
@@ -99,14 +103,17 @@ def test_logs_are_complete_json_lines(tmp_path):
     for path in logs:
         lines = path.read_text().splitlines()
         recs = [json.loads(line) for line in lines]  # every line valid JSON
-        rid = recs[0]["robot"]
-        iters = [r for r in recs if r["kind"] == "iteration"]
+        assert all(set(r) == LOG_KEYS for r in recs)  # the one schema
+        rid = recs[0]["fields"]["robot"]
+        assert {r["source"] for r in recs} == {f"agent-{rid}"}
+        iters = [r["fields"] for r in recs if r["event"] == "iteration"]
         assert len(iters) == cfg.world.steps * cfg.gbp.iters_per_step
         sent = sum(r["sent"] for r in iters)
         assert sent == res.traffic["per_robot"][str(rid)]["sent_msgs"]
-        assert recs[-1]["kind"] == "bye"
+        assert recs[-1]["event"] == "bye"
     coord = [json.loads(x) for x in (tmp_path / "coordinator.jsonl").read_text().splitlines()]
-    assert coord[-1]["kind"] == "done"
+    assert all(set(r) == LOG_KEYS and r["source"] == "coordinator" for r in coord)
+    assert coord[-1]["event"] == "done"
 
 
 def after_step(out: Path, step: int, action):
@@ -118,7 +125,7 @@ def after_step(out: Path, step: int, action):
             log = out / "coordinator.jsonl"
             deadline = time.monotonic() + 60
             while time.monotonic() < deadline:
-                if log.exists() and f'"step_done", "step": {step}' in log.read_text():
+                if log.exists() and f'"step_done", "fields": {{"step": {step},' in log.read_text():
                     break
                 time.sleep(0.02)
             action(procs)
@@ -186,10 +193,11 @@ def test_malformed_input_is_logged_and_dropped(tmp_path):
     bad = 0
     for path in (tmp_path / "logs").glob("agent-*.jsonl"):
         recs = [json.loads(x) for x in path.read_text().splitlines()]
-        bad += sum(1 for r in recs if r["kind"] == "bad_input")
+        bad += sum(1 for r in recs if r["event"] == "bad_input")
         for r in recs:
-            if r["kind"] == "bad_input":
-                assert r["reason"] and "key" in r
+            if r["event"] == "bad_input":
+                assert r["level"] == "warning"
+                assert r["fields"]["reason"] and "key" in r["fields"]
     assert bad >= 3 * 4  # every agent logged each malformed sample on its keys
     assert_same_estimates(ref.estimates, tmp_path)
 
@@ -230,5 +238,6 @@ def test_an_observer_sees_the_same_run_in_process_and_in_the_emulator(tmp_path):
         np.testing.assert_array_equal(va.truth.T_WB, vb.truth.T_WB)
         assert va.metrics == vb.metrics
         assert va.info is not None and va.info.shape == (6, 6, 6)
+        np.testing.assert_array_equal(va.info, vb.info)  # the agents report their belief
     assert a.config[1] == b.config[1] == 6
     assert a.closed[0].final == b.closed[0].final

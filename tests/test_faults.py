@@ -49,7 +49,7 @@ def test_schedule_parses_every_kind() -> None:
     assert (pause.start, pause.end, pause.robots) == (6, 8, (6,))
     assert (kill.end, restart.start, restart.wait) == (None, 12, True)
     assert load_schedule(Path(__file__).parents[1] / "faults" / "acceptance.yaml", N, STEPS)
-    fs = parse_schedule([{"at": 1, "loss": "25%"}, {"at": 3, "delay": "0.05s", "for": 2}], N, STEPS)
+    fs = parse_schedule([{"at": 1, "loss": 0.25}, {"at": 3, "delay": "0.05s", "for": 2}], N, STEPS)
     assert fs[0].loss == 0.25 and fs[0].robots == tuple(range(N)) and fs[0].end is None
     assert fs[1].delay_ms == 50.0
 
@@ -57,10 +57,13 @@ def test_schedule_parses_every_kind() -> None:
 @pytest.mark.parametrize(
     "doc,match",
     [
-        ([{"at": 2, "loss": 50, "color": "red"}], r"faults\[0\]\.color: unknown key \(value 'red'"),
+        (
+            [{"at": 2, "loss": 0.5, "color": "red"}],
+            r"faults\[0\]\.color: unknown key \(value 'red'",
+        ),
         ({"faults": [], "version": 2}, r"version: unknown key at the top"),
         (
-            [{"at": 2, "for": -3, "loss": 50}],
+            [{"at": 2, "for": -3, "loss": 0.5}],
             r"faults\[0\]\.for: must be a number of steps >= 1, got -3",
         ),
         ([{"at": 2, "for": 0, "pause": 1}], r"faults\[0\]\.for: .* got 0"),
@@ -70,7 +73,7 @@ def test_schedule_parses_every_kind() -> None:
         ([{"at": 2}, {"at": 8, "kill": 9}], r"faults\[0\]: needs exactly one action"),
         ([{"at": 8, "kill": 9}], r"faults\[0\]\.kill: robot 9 does not exist \(robots 0\.\.7\)"),
         (
-            [{"at": 8, "loss": 10, "robots": [1, 12]}],
+            [{"at": 8, "loss": 0.1, "robots": [1, 12]}],
             r"faults\[0\]\.robots: robot 12 does not exist",
         ),
         (
@@ -78,14 +81,23 @@ def test_schedule_parses_every_kind() -> None:
             r"faults\[0\]\.partition\[1\]: robot 1 is in two groups",
         ),
         ([{"at": 2, "partition": "0,1|8"}], r"partition\[1\]: robot 8 does not exist"),
-        ([{"at": 2, "loss": 150}], r"faults\[0\]\.loss: must be a percentage in 0\.\.100, got 150"),
-        ([{"at": 2, "loss": -5}], r"faults\[0\]\.loss: must be a percentage in 0\.\.100, got -5"),
+        # a loss is a fraction, as everywhere: a percentage is refused, naming the value
+        (
+            [{"at": 2, "loss": 50}],
+            r"faults\[0\]\.loss: must be a fraction 0\.\.1, got 50 \(50 % is 0\.5\)",
+        ),
+        (
+            [{"at": 2, "loss": "25%"}],
+            r"faults\[0\]\.loss: '25%': a loss is a fraction 0\.\.1, not a",
+        ),
+        ([{"at": 2, "loss": 150}], r"faults\[0\]\.loss: must be a fraction 0\.\.1, got 150$"),
+        ([{"at": 2, "loss": -0.05}], r"faults\[0\]\.loss: must be a fraction 0\.\.1, got -0\.05"),
         ([{"at": 2, "delay": -5}], r"faults\[0\]\.delay: must be a finite duration >= 0, got -5"),
         ([{"at": 2, "delay": 5, "jitter": "-1ms"}], r"faults\[0\]\.jitter: must be >= 0"),
         ([{"at": 2, "kill": 1, "robots": [2]}], r"faults\[0\]\.robots: not a field of kill"),
         ([{"at": 2, "restart": 1, "for": 2}], r"faults\[0\]\.for: restart is instantaneous"),
-        ([{"at": 2, "loss": 5, "layer": "radio"}], r"faults\[0\]\.layer: must be one of"),
-        ([{"at": 2, "loss": 5, "kill": 3}], r"needs exactly one action .* got loss, kill"),
+        ([{"at": 2, "loss": 0.05, "layer": "radio"}], r"faults\[0\]\.layer: must be one of"),
+        ([{"at": 2, "loss": 0.05, "kill": 3}], r"needs exactly one action .* got loss, kill"),
         (
             [{"at": 2, "for": 4, "partition": "0|1"}, {"at": 4, "partition": "2|3"}],
             r"faults\[1\]\.partition: overlaps faults\[0\]",
@@ -114,17 +126,17 @@ def test_schedule_file_errors_name_the_setting(tmp_path: Path) -> None:
 def test_container_faults_need_a_backend() -> None:
     with pytest.raises(FaultError, match="kill: no fault backend"):
         FaultInjector(parse_schedule([{"at": 2, "kill": 1}], N, STEPS), N)
-    FaultInjector(parse_schedule([{"at": 2, "loss": 10}], N, STEPS), N)  # channel faults: fine
+    FaultInjector(parse_schedule([{"at": 2, "loss": 0.1}], N, STEPS), N)  # channel faults: fine
 
 
 def test_channel_state_by_step() -> None:
     fs = parse_schedule(
         [
-            {"at": 2, "for": 3, "loss": 50},
-            {"at": 3, "for": 1, "loss": 50, "robots": [1], "layer": "channel"},
+            {"at": 2, "for": 3, "loss": 0.5},
+            {"at": 3, "for": 1, "loss": 0.5, "robots": [1], "layer": "channel"},
             {"at": 3, "for": 2, "delay": 30, "jitter": 5, "robots": [2]},
             {"at": 4, "for": 2, "partition": "0,1|2,3"},
-            {"at": 4, "loss": 10, "layer": "kernel"},
+            {"at": 4, "loss": 0.1, "layer": "kernel"},
         ],
         4,
         8,
@@ -294,7 +306,13 @@ def cfg(n=5, steps=7, iters=6, seed=4, dropout=0.0) -> RunConfig:
 
 
 def events(path: Path) -> list[dict]:
+    """The records of a log (agent.jsonlog's schema)."""
     return [json.loads(x) for x in path.read_text().splitlines()]
+
+
+def fields(recs: list[dict], event: str) -> list[dict]:
+    """The fields of the records of ``event``."""
+    return [r["fields"] for r in recs if r["event"] == event]
 
 
 def test_killed_agent_restarts_from_its_journal_and_catches_up(tmp_path: Path) -> None:
@@ -308,7 +326,7 @@ def test_killed_agent_restarts_from_its_journal_and_catches_up(tmp_path: Path) -
             {"at": 3, "kill": 2},
             {"at": 5, "restart": 2},
             {"at": 2, "for": 2, "partition": "0,1|2,3,4"},
-            {"at": 4, "for": 2, "loss": 40, "robots": [0, 3]},
+            {"at": 4, "for": 2, "loss": 0.4, "robots": [0, 3]},
         ],
         c.world.robots,
         c.world.steps,
@@ -324,23 +342,23 @@ def test_killed_agent_restarts_from_its_journal_and_catches_up(tmp_path: Path) -
     assert len(res["history"]) == c.world.steps
     assert set(res["per_robot_final"]) == {str(r) for r in range(c.world.robots)}  # all complete
     coord = events(tmp_path / "coordinator.jsonl")
-    join2 = [e for e in coord if e["kind"] == "join" and e["robot"] == 2]
+    join2 = [e for e in fields(coord, "join") if e["robot"] == 2]
     # killed at the start of step 3, before its sensing: the journal ends at step 2
     assert len(join2) == 2 and join2[1]["want_id"] == 2 and join2[1]["resume_step"] == 2
-    catch = [e for e in coord if e["kind"] == "catch_up" and e["robot"] == 2]
+    catch = [e for e in fields(coord, "catch_up") if e["robot"] == 2]
     assert catch and catch[-1]["first"] == 3 and catch[-1]["last"] == 4
     log2 = events(tmp_path / "logs" / "agent-002.jsonl")
-    joined = [e for e in log2 if e["kind"] == "joined"]
+    joined = fields(log2, "joined")
     assert len(joined) == 2 and joined[1]["restored"]["state_step"] == 2
     assert joined[1]["restored"]["step"] == 2
-    sensed = [e["step"] for e in log2 if e["kind"] == "step"]
+    sensed = [e["step"] for e in fields(log2, "step")]
     assert sensed == list(range(1, c.world.steps + 1))  # every step once, 3 and 4 caught up
-    iterated = sorted({e["step"] for e in log2 if e["kind"] == "iteration"})
+    iterated = sorted({e["step"] for e in fields(log2, "iteration")})
     assert iterated == [1, 2, 5, 6, 7]
     med = float(np.median([v["T_WB"]["ate_m"] for v in res["per_robot_final"].values()]))
     assert res["per_robot_final"]["2"]["T_WB"]["ate_m"] < 2.0 * med
     for kind in ("fault_applied", "fault_lifted"):
-        assert any(e["kind"] == kind for e in coord)
+        assert fields(coord, kind)
 
 
 def test_paused_agent_is_left_out_and_caught_up(tmp_path: Path) -> None:
@@ -352,12 +370,11 @@ def test_paused_agent_is_left_out_and_caught_up(tmp_path: Path) -> None:
     assert "SIGSTOP" in f["how"]["1"]
     assert set(res["per_robot_final"]) == {"0", "1", "2", "3"}
     coord = events(tmp_path / "coordinator.jsonl")
-    live = {e["step"]: e["live"] for e in coord if e["kind"] == "step_done"}
+    live = {e["step"]: e["live"] for e in fields(coord, "step_done")}
     assert 1 not in live[2] and 1 not in live[3] and 1 in live[4]
     # thawed at the start of step 4: sent the sensing of steps 2-3, then step 4 as usual
     assert any(
-        e["kind"] == "catch_up" and e["robot"] == 1 and (e["first"], e["last"]) == (2, 3)
-        for e in coord
+        e["robot"] == 1 and (e["first"], e["last"]) == (2, 3) for e in fields(coord, "catch_up")
     )
 
 
@@ -370,7 +387,7 @@ def test_swarm_fault_by_hand(tmp_path: Path) -> None:
     out: dict[str, list] = {"replies": []}
 
     def step_now(log: Path) -> int:
-        done = [e["step"] for e in events(log) if e["kind"] == "step_done"] if log.exists() else []
+        done = [e["step"] for e in fields(events(log), "step_done")] if log.exists() else []
         return max(done, default=0)
 
     def driver(procs):

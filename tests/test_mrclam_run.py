@@ -14,7 +14,9 @@ from agent.gbp.settings import GBPSettings
 from agent.lie import SE2
 from coordinator import cli
 from coordinator.baselines.batch_map import run_map
-from coordinator.runs.mrclam import run_inproc, write_outputs, yaw_quaternion
+from coordinator.outputs.mrclam import write_outputs
+from coordinator.outputs.tum import as_se3, quaternions
+from coordinator.runs.mrclam import run_inproc
 from coordinator.runs.result import RunResult
 from coordinator.runtime.launcher import run_mrclam
 from coordinator.world.mrclam import MrclamConfig, MrclamScenario, load
@@ -195,9 +197,10 @@ def test_tum_files_read_by_evo(tmp_path: Path) -> None:
 
 
 def test_yaw_quaternion() -> None:
-    q = yaw_quaternion(np.array([0.0, np.pi / 2, -np.pi]))
+    yaws = SE2.exp(np.array([[0, 0, 0], [0, 0, np.pi / 2], [0, 0, -np.pi]]))
+    q = quaternions(as_se3(yaws)[:, :3, :3])
     np.testing.assert_allclose(q[1], [0, 0, np.sqrt(0.5), np.sqrt(0.5)])
-    np.testing.assert_allclose(q[2], [0, 0, -1, 0], atol=1e-15)
+    np.testing.assert_allclose(np.abs(q[2]), [0, 0, 1, 0], atol=1e-15)
 
 
 @pytest.mark.parametrize(

@@ -27,6 +27,7 @@ from agent.gbp.graph import FactorGraph
 from coordinator.runs.config import RunConfig
 from coordinator.runs.inproc import Swarm
 from coordinator.runs.metrics import metrics
+from coordinator.runs.observe import Observer
 from coordinator.runs.result import RunResult
 from coordinator.world.simulated import World
 
@@ -385,20 +386,22 @@ def solve_lm(
     }
 
 
-def run_lm(cfg: RunConfig) -> RunResult:
+def run_lm(cfg: RunConfig, observer: Observer | None = None) -> RunResult:
     """The simulated world of ``cfg`` for all its steps, the robots' whole graph built
     without iterating, solved once; the results schema of
     :func:`coordinator.runs.inproc.run_gbp` (``history`` holds the final step only,
     ``traffic`` is empty, ``lm`` adds the solver's counters). ``calib``, ``robust`` and
-    ``calib_sigma`` come from ``cfg.gbp``."""
+    ``calib_sigma`` come from ``cfg.gbp``. ``observer`` is shown the start and the end."""
     t0 = time.perf_counter()
+    if observer is not None:
+        observer.start(cfg.to_dict() | {"solver": "lm"}, cfg.world.robots)
     swarm = Swarm.of(World(cfg.world), cfg.gbp).sense_all()
     init = swarm.initial()
     counters = solve_lm(swarm.graph, cfg.gbp.robust)
     gt = swarm.scenario.truth()
     est = swarm.estimates()
     final = metrics(*est, *gt)
-    return RunResult(
+    res = RunResult(
         config=cfg.to_dict() | {"solver": "lm"},
         initial=metrics(*init, *gt),
         final=final,
@@ -407,3 +410,6 @@ def run_lm(cfg: RunConfig) -> RunResult:
         extra={"lm": counters},
         estimates=est,
     )
+    if observer is not None:
+        observer.close(res, gt)
+    return res

@@ -1,42 +1,82 @@
-"""The ``swarm`` command line.
-
-``swarm sim``     the whole swarm in this process (fast path; ``--solver gbp|lm``)
-``swarm run``     the emulator: a coordinator and N ``swarm-agent`` processes over Zenoh
-``swarm mrclam``  real data: UTIAS MR.CLAM in SE(2), sliding-window GBP (paper Table II)
-``swarm compose-run``  the emulator in containers: router, coordinator, N agents, faults
-``swarm fault``   inject a fault into a running swarm by hand
-
-One module per command (:mod:`coordinator.cli.sim`, ...); the options they share are in
-:mod:`coordinator.cli.options`.
-"""
+"""The ``swarm`` command line: one module per command (:mod:`coordinator.cli.sim`, ...); the
+options they share are in :mod:`coordinator.cli.options`, scenario files (``--config``) in
+:mod:`coordinator.cli.configfile`, the optional dependencies' checks in
+:mod:`coordinator.cli.extras`."""
 
 from __future__ import annotations
 
-import argparse
+import os
 import sys
 
-from agent.envsettings import EnvError, apply_env_defaults, check_unknown
-from coordinator.cli import compose, mrclam, run, sim
+from agent.envsettings import ArgumentParser, EnvError, apply_env_defaults, check_unknown, version
+from coordinator.cli import compose, configfile, extras, logs, mrclam, run, sim
 from coordinator.cli.options import ConfigError
+
+DESCRIPTION = (
+    "gbp-swarm: distributed multi-robot localisation and extrinsic calibration by Gaussian "
+    "Belief Propagation, run in this process, as an emulator (one OS process per robot over "
+    "Zenoh), in containers, or on the UTIAS MR.CLAM dataset."
+)
+EPILOG = (
+    "`swarm COMMAND --help` lists a command's options. Settings: flags, or a scenario file "
+    "(--config FILE, YAML or TOML, or a run's results.json) that flags override. SWARM_* "
+    "environment variables are read only by the container entry points (swarm coordinator, "
+    "swarm-agent)."
+)
+#: The commands that run a swarm here, which a SWARM_* variable in the shell does not set.
+RUNS = ("sim", "run", "compose-run", "mrclam")
+ENV_RENAME = {"connect": "SWARM_ROUTER", "zenoh_mode": "SWARM_MODE"}
+
+
+def parser() -> tuple[ArgumentParser, dict[str, ArgumentParser]]:
+    """The ``swarm`` parser, and each command's parser by name."""
+    p = ArgumentParser(prog="swarm", description=DESCRIPTION, epilog=EPILOG)
+    p.add_argument("--version", action="version", version=f"swarm (gbp-swarm) {version()}")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    sim.add(sub)
+    run.add(sub)
+    mrclam.add(sub)
+    compose.add(sub)
+    logs.add(sub)
+    return p, sub.choices
+
+
+def command_of(argv: list[str]) -> str | None:
+    """The command named in ``argv`` (the top-level parser has only switches)."""
+    return next((x for x in argv if not x.startswith("-")), None)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="swarm", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="cmd", required=True)
-    sim.add(sub)
-    pc = run.add(sub)
-    mrclam.add(sub)
-    compose.add(sub)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    p, commands = parser()
+    cmd = command_of(argv)
+    applied: dict = {}
     try:
-        check_unknown()
-        applied = apply_env_defaults(
-            pc, rename={"connect": "SWARM_ROUTER", "zenoh_mode": "SWARM_MODE"}
-        )
-    except EnvError as e:
+        if cmd == "coordinator":  # a container entry point: SWARM_* are its settings
+            check_unknown()
+            applied = apply_env_defaults(commands[cmd], rename=ENV_RENAME)
+        a = p.parse_args(argv)
+        if getattr(a, "config", None) is not None:
+            sp = commands[a.cmd]
+            scenario = configfile.settings(a.cmd, sp, a.config)
+            sp.set_defaults(**scenario.values)
+            if a.cmd == "coordinator":  # the environment overrides the file
+                applied = apply_env_defaults(sp, rename=ENV_RENAME)
+            applied = scenario.sources() | applied
+            a = p.parse_args(argv)
+    except (EnvError, ConfigError) as e:
         print(f"swarm: {e}", file=sys.stderr)
         return 2
-    a = p.parse_args(argv)
-    a.env_sources = applied if a.cmd == "coordinator" else {}
+    if a.cmd in RUNS:
+        ignored = sorted(k for k in os.environ if k.startswith("SWARM_"))
+        if ignored:
+            print(
+                f"swarm {a.cmd}: not read: {', '.join(ignored)} (SWARM_* variables set only "
+                "the container entry points swarm coordinator and swarm-agent; use the "
+                "options or --config)",
+                file=sys.stderr,
+            )
+    a.env_sources = applied
     a.connect_from_env = None
     if getattr(a, "connect", "absent") is None:
         a.connect = ["tcp/127.0.0.1:7447"]
@@ -47,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     from coordinator.runtime.faults import FaultError
 
     try:
+        extras.check(a)
         return int(a.func(a) or 0)
     except (ConfigError, FaultError) as e:
         print(f"swarm: {e}", file=sys.stderr)

@@ -8,6 +8,7 @@ import argparse
 import contextlib
 import os
 import re
+import shutil
 import signal
 import sys
 import time
@@ -35,6 +36,7 @@ from coordinator.deploy.compose import (
 )
 from coordinator.runs.result import print_report
 from coordinator.runtime.faults import ACTIONS, KINDS, LAYERS, FaultError
+from coordinator.runtime.faults.values import fraction
 
 
 def add(sub: Any) -> None:
@@ -44,26 +46,39 @@ def add(sub: Any) -> None:
         "schedule, collect logs and results, report, tear down",
     )
     options.add_run_options(pc)
-    pc.add_argument("--faults", type=Path, default=None, help="a YAML fault schedule")
-    pc.add_argument("--mode", choices=["lockstep", "async"], default="lockstep")
-    pc.add_argument("--rate", type=float, default=20.0, help="async: iterations per second")
+    pc.add_argument(
+        "--faults", type=Path, default=None, help="a YAML fault schedule (default: none)"
+    )
+    pc.add_argument(
+        "--mode", choices=["lockstep", "async"], default="lockstep", help="as swarm run's --mode"
+    )
+    pc.add_argument(
+        "--rate", type=float, default=20.0, help="async: iterations per second per robot [1/s]"
+    )
     pc.add_argument(
         "--sites",
         type=int,
         default=1,
-        help="1: one network and router; 2: two networks, a router each, connected",
+        help="1: one network and router; 2: two networks, a router each, connected [count]",
     )
-    pc.add_argument("--image", default=DEFAULT_IMAGE)
+    pc.add_argument("--image", default=DEFAULT_IMAGE, help="the image of every service")
     pc.add_argument(
         "--build",
         choices=["auto", "always", "never"],
         default="auto",
         help="auto: run docker/build-image.sh if the image is missing or older than the sources",
     )
-    pc.add_argument("--compose-file", type=Path, default=None)
-    pc.add_argument("--project", default=None, help="compose project name (default gbp-<run>)")
-    pc.add_argument("--join-timeout", type=float, default=180.0)
-    pc.add_argument("--timeout", type=float, default=3600.0, help="seconds for the whole run")
+    pc.add_argument(
+        "--compose-file",
+        type=Path,
+        default=None,
+        help="(default: compose.yaml, compose.two-sites.yaml with --sites 2)",
+    )
+    pc.add_argument("--project", default=None, help="compose project name (default: gbp-<run>)")
+    pc.add_argument(
+        "--join-timeout", type=float, default=180.0, help="wait for every robot to join [s]"
+    )
+    pc.add_argument("--timeout", type=float, default=3600.0, help="the whole run [s]")
     pc.add_argument("--sample-period", type=float, default=2.0, help="memory sampling [s]")
     pc.add_argument("--keep", action="store_true", help="leave the project running")
     pc.set_defaults(func=cmd_compose_run)
@@ -73,24 +88,50 @@ def add(sub: Any) -> None:
     pf.add_argument(
         "value",
         metavar="VALUE",
-        help="loss %%, delay ms, groups '0,1|2,3', or robot ids '3' / '1,2' / all",
+        help="loss: a fraction 0..1 (0.3 is 30 %%); delay: ms; partition: groups '0,1|2,3'; "
+        "kill, pause, ...: robot ids '3' / '1,2' / all",
     )
-    pf.add_argument("--at", type=int, default=None, help="step (default: the next one)")
-    pf.add_argument("--for", dest="for_", metavar="N", type=int, default=None, help="steps")
-    pf.add_argument("--robots", default=None, help="loss/delay: ids '1,2' or all (default)")
-    pf.add_argument("--jitter", default=None, help="delay: jitter ms")
-    pf.add_argument("--layer", choices=list(LAYERS), default=None)
+    pf.add_argument(
+        "--at", type=int, default=None, help="the step [timestep] (default: the next one)"
+    )
+    pf.add_argument(
+        "--for",
+        dest="for_",
+        metavar="N",
+        type=int,
+        default=None,
+        help="how long [timesteps] (default: none, to the end)",
+    )
+    pf.add_argument("--robots", default=None, help="loss/delay: ids '1,2' or all (default: all)")
+    pf.add_argument("--jitter", default=None, help="delay: jitter [ms] (default: none)")
+    pf.add_argument(
+        "--layer",
+        choices=list(LAYERS),
+        default=None,
+        help="loss/delay: where they are made (default: both)",
+    )
     pf.add_argument("--no-wait", action="store_true", help="restart: do not hold the run")
-    pf.add_argument("--run", default=os.environ.get("SWARM_RUN", "run"))
+    pf.add_argument(
+        "--run",
+        default=os.environ.get("SWARM_RUN", "run"),
+        help="the run's name (default: $SWARM_RUN, else run)",
+    )
     pf.add_argument(
         "--connect",
         dest="endpoints",
         action="append",
         default=None,
-        help="router endpoint (default $SWARM_ROUTER or tcp/127.0.0.1:7447)",
+        help="router endpoint (default: $SWARM_ROUTER, else tcp/127.0.0.1:7447)",
     )
-    pf.add_argument("--router-timeout", type=float, default=10.0)
-    pf.add_argument("--timeout", type=float, default=20.0)
+    pf.add_argument(
+        "--router-timeout",
+        type=float,
+        default=10.0,
+        help="wait for the router's port to accept connections [s]",
+    )
+    pf.add_argument(
+        "--timeout", type=float, default=20.0, help="wait for the coordinator's answer [s]"
+    )
     pf.set_defaults(func=cmd_fault)
 
 
@@ -148,16 +189,17 @@ def show_progress(prog: Progress, robots: int, steps: int) -> Callable[[dict[str
     done = prog.add_task("steps", total=steps)
     joined: set[int] = set()
 
-    def on_record(r: dict[str, Any]) -> None:
-        if r.get("kind") == "join":
-            joined.add(r.get("robot"))
+    def on_record(r: dict[str, Any]) -> None:  # a line of agent.jsonlog's schema
+        event, f = r.get("event"), r.get("fields") or {}
+        if event == "join":
+            joined.add(f.get("robot"))
             prog.update(joins, completed=len(joined))
-        elif r.get("kind") == "step_done":
-            prog.update(done, completed=r["step"])
-        elif r.get("kind") in ("fault_applied", "fault_lifted", "fault_error"):
+        elif event == "step_done":
+            prog.update(done, completed=f["step"])
+        elif event in ("fault_applied", "fault_lifted", "fault_error"):
             prog.console.print(
-                f"step {r.get('step')}: {r['kind']} {r.get('id', '')} "
-                f"{r.get('fault', '')} {r.get('robots', '')} {r.get('error', '')}"
+                f"step {f.get('step')}: {event} {f.get('id', '')} "
+                f"{f.get('fault', '')} {f.get('robots', '')} {f.get('error', '')}"
             )
 
     return on_record
@@ -199,6 +241,8 @@ def cmd_compose_run(a: argparse.Namespace) -> int:
     t_build = build_image(a.image, a.build, client, console.print)
     if t_build:
         console.print(f"image {a.image} built in {t_build:.1f} s")
+    if options.check_view(a):
+        start_view(a, client, console)
     faults_dir = prepare_out(s.out, a.faults if s.schedule else None)
     swarm = swarm_env(a, s.run, FAULTS_IN_CONTAINER if faults_dir else None)
     with interrupts():
@@ -224,6 +268,7 @@ def cmd_compose_run(a: argparse.Namespace) -> int:
             with options.progress_bar(console) as prog:
                 project.follow(show_progress(prog, a.robots, a.steps), a.timeout)
             report(console, project.collect(t_build), project)
+            save_view(a, s.out, console)
             return 0
         except KeyboardInterrupt:
             console.print("interrupted: tearing down")
@@ -237,11 +282,44 @@ def cmd_compose_run(a: argparse.Namespace) -> int:
                 )
 
 
+def start_view(a: argparse.Namespace, client: Any, console: Console) -> None:
+    """The live view of a compose run: the image must have rerun-sdk (the containers log);
+    ``--rerun`` spawns a viewer here, which they reach as ``host.docker.internal``."""
+    try:
+        client.containers.run(a.image, ["python", "-c", "import rerun"], remove=True)
+    except Exception:  # noqa: BLE001 - a non-zero exit (ContainerError) or no such image
+        raise options.ConfigError(
+            f"--rerun, --rerun-connect, --rerun-save: image {a.image} has no rerun-sdk; build "
+            f"it with the view extra: EXTRAS=lm,view docker/build-image.sh --tag {a.image}"
+        ) from None
+    if a.rerun:
+        import rerun as rr
+
+        rr.spawn(port=9876, connect=False, hide_welcome_screen=True)
+        console.print("rerun viewer on port 9876 (the containers: host.docker.internal:9876)")
+
+
+def save_view(a: argparse.Namespace, out: Path, console: Console) -> None:
+    """``--rerun-save FILE``: the recording the containers made in ``out``, moved to FILE."""
+    if a.rerun_save is None:
+        return
+    made = out / "view.rrd"
+    if not made.exists():
+        console.print(f"--rerun-save: the coordinator left no recording ({made})")
+        return
+    if made.resolve() != a.rerun_save.resolve():
+        a.rerun_save.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(made, a.rerun_save)
+    console.print(f"recording: {a.rerun_save} (open it with: rerun {a.rerun_save})")
+
+
 def fault_spec(a: argparse.Namespace) -> dict[str, Any]:
     """The schedule entry of ``swarm fault KIND VALUE [options]``."""
     if a.kind not in ACTIONS:
         raise FaultError(f"KIND: {a.kind!r} is not one of {', '.join(ACTIONS)}")
     spec: dict[str, Any] = {a.kind: KINDS[a.kind].from_text(a.value)}
+    if a.kind == "loss":  # a fraction, as every loss: refused here, before anything is sent
+        fraction(spec["loss"], "loss")
     robots = a.robots
     if robots is not None and robots != "all":
         robots = [int(x) for x in robots.split(",") if x.strip()]

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from rich.console import Console
@@ -39,21 +39,67 @@ def parse_partitions(text: str | None) -> tuple[tuple[int, ...], ...]:
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
     """Options common to every way of running the swarm."""
-    p.add_argument("--robots", type=int, default=16)
-    p.add_argument("--steps", type=int, default=20)
-    p.add_argument("--iters", type=int, default=30, help="GBP iterations after each motion")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--calib", action=argparse.BooleanOptionalAction, default=True)
-    p.add_argument("--robust", action=argparse.BooleanOptionalAction, default=True)
-    p.add_argument("--dropout", type=float, default=0.3, help="internal and external")
-    p.add_argument("--outliers", type=float, default=0.0)
-    p.add_argument("--lambda-max", type=float, default=10.0, help="cap of the regulariser")
+    add_config_option(p)
+    p.add_argument("--robots", type=int, default=16, help="robots in the swarm [count]")
+    p.add_argument("--steps", type=int, default=20, help="motions of each robot [timesteps]")
+    p.add_argument("--iters", type=int, default=30, help="GBP iterations after each motion [count]")
     p.add_argument(
-        "--paper-lambda", action="store_true", help="the paper's regulariser, no cap on lambda"
+        "--seed", type=int, default=0, help="of the world, GBP's dropout and the channel [integer]"
     )
-    p.add_argument("--comm-range", type=float, default=None, help="metres (default unlimited)")
-    p.add_argument("--comm-loss", type=float, default=0.0)
-    p.add_argument("--partitions", type=str, default=None, help="groups, e.g. 0,1,2|3,4")
+    p.add_argument(
+        "--calib",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="estimate the extrinsics T_BS, t_BM",
+    )
+    p.add_argument(
+        "--robust",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="DCS kernel on the observation factors",
+    )
+    p.add_argument(
+        "--dropout",
+        type=float,
+        default=0.3,
+        help="probability that a GBP message is dropped, internal and external [fraction 0..1]",
+    )
+    p.add_argument(
+        "--outliers",
+        type=float,
+        default=0.0,
+        help="probability that an observation is an outlier [fraction 0..1]",
+    )
+    p.add_argument(
+        "--lambda-max",
+        type=float,
+        default=10.0,
+        help="cap of the adaptive regulariser lambda [information units]",
+    )
+    p.add_argument(
+        "--paper-lambda",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="the paper's regulariser, no cap on lambda",
+    )
+    p.add_argument(
+        "--comm-range",
+        type=float,
+        default=None,
+        help="range of a link, between true positions [m] (default: none, unlimited)",
+    )
+    p.add_argument(
+        "--comm-loss",
+        type=float,
+        default=0.0,
+        help="probability that a batch between two robots is lost [fraction 0..1: 0.3 is 30 %%]",
+    )
+    p.add_argument(
+        "--partitions",
+        type=str,
+        default=None,
+        help="groups of robots that only hear each other, e.g. 0,1,2|3,4 (default: none)",
+    )
     p.add_argument(
         "--sensor",
         choices=list(MODELS),
@@ -64,7 +110,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         "--window",
         type=int,
         default=None,
-        help="each robot's sliding window in timesteps (default none: the whole run)",
+        help="each robot's sliding window [timesteps] (default: none, the whole run)",
     )
     p.add_argument(
         "--window-prior",
@@ -72,7 +118,178 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         default="joint",
         help="what a timestep leaving the window leaves (agent.window)",
     )
-    p.add_argument("--out", type=Path, default=None)
+    p.add_argument(
+        "--out", type=Path, default=None, help="the run's folder (default: runs/KIND-TIME)"
+    )
+    add_view_options(p)
+    add_ros2_options(p)
+
+
+def add_ros2_options(p: argparse.ArgumentParser) -> None:
+    """``--mcap FILE`` and ``--ros2 ENDPOINT``: the run as ROS 2 messages
+    (:mod:`coordinator.outputs.ros2`)."""
+    g = p.add_argument_group("ROS 2 tools (rosbags, mcap: pip install 'gbp-swarm[ros2]')")
+    g.add_argument(
+        "--mcap",
+        metavar="FILE",
+        type=Path,
+        default=None,
+        help="record the run's ROS 2 messages (poses with covariance, truth, paths, links, "
+        "events) to FILE.mcap, which Foxglove opens",
+    )
+    g.add_argument(
+        "--ros2",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help="publish the same messages on Zenoh, laid out as zenoh-bridge-ros2dds lays out "
+        "ROS 2 topics, to the bridge or router at ENDPOINT (e.g. tcp/127.0.0.1:7447)",
+    )
+    g.add_argument(
+        "--ros2-namespace",
+        metavar="NS",
+        default="/",
+        help="the bridge's ROS 2 namespace, prefixed to every key (default: /, none)",
+    )
+
+
+def output_observers(
+    a: argparse.Namespace,
+    out: Path | None,
+    times: Sequence[float] | None = None,
+    names: Sequence[str] | None = None,
+) -> list:
+    """The observers that write a run's files for other tools: the TUM trajectories in
+    ``out`` (None: not these), ``--mcap`` and ``--ros2``. ``times[t]``: the time of step
+    ``t`` (default ``t`` s); ``names``: the robots' names (default ``robot<id>``)."""
+    members: list = []
+    if out is not None:
+        from coordinator.outputs.tum import TumFiles
+
+        members.append(TumFiles(out, times))
+    env = getattr(a, "env_sources", None)
+    mcap, ros2 = getattr(a, "mcap", None), getattr(a, "ros2", None)
+    if mcap is not None and mcap.suffix != ".mcap":
+        where = source("--mcap", "mcap", mcap, env)
+        raise ConfigError(f"{where}: {str(mcap)!r} is not a .mcap file name")
+    try:
+        if mcap is not None:
+            from coordinator.outputs.mcapfile import McapRecording
+
+            members.append(McapRecording(mcap, times, names))
+        if ros2:
+            from coordinator.outputs.ros2bridge import Ros2Bridge
+
+            endpoints = [e for x in ros2 for e in x.split(",") if e]
+            members.append(Ros2Bridge(endpoints, times, names, a.ros2_namespace))
+    except ImportError as e:
+        raise ConfigError(str(e)) from None
+    except ValueError as e:
+        where = source("--ros2-namespace", "ros2_namespace", a.ros2_namespace, env)
+        raise ConfigError(f"{where}: {e}") from None
+    return members
+
+
+def combine(*observers):  # noqa: ANN201, ANN002 - an Observer, or None
+    """One observer of several (None among them skipped; None if none is left)."""
+    from coordinator.runs.observe import Observers
+
+    members = [o for o in observers if o is not None]
+    if not members:
+        return None
+    return members[0] if len(members) == 1 else Observers(members)
+
+
+def run_observers(a: argparse.Namespace, out: Path | None):  # noqa: ANN201 - Observer or None
+    """Every observer a run's options ask for: the live view (:func:`view_observer`) and
+    :func:`output_observers`."""
+    return combine(view_observer(a), *output_observers(a, out))
+
+
+def add_view_options(p: argparse.ArgumentParser) -> None:
+    """``--rerun``, ``--rerun-connect``, ``--rerun-save``: the live view
+    (:mod:`coordinator.outputs.rerun`)."""
+    g = p.add_argument_group("live 3-D view (rerun-sdk: pip install 'gbp-swarm[view]')")
+    g.add_argument(
+        "--rerun",
+        action="store_true",
+        help="spawn a rerun viewer (port 9876; reuses one already there) and show the run live",
+    )
+    g.add_argument(
+        "--rerun-connect",
+        metavar="ADDR",
+        default=None,
+        help="show the run in the viewer or rerun gRPC server at ADDR "
+        "(rerun+http://HOST:PORT/proxy, HOST:PORT or PORT)",
+    )
+    g.add_argument(
+        "--rerun-save",
+        metavar="FILE.rrd",
+        type=Path,
+        default=None,
+        help="record the run to FILE.rrd (open it with: rerun FILE.rrd)",
+    )
+
+
+def view_observer(a: argparse.Namespace):  # noqa: ANN201 - an Observer, or None
+    """The :class:`~coordinator.outputs.rerun.RerunObserver` of ``--rerun``,
+    ``--rerun-connect`` and ``--rerun-save`` (None without them; :func:`check_view`)."""
+    if not check_view(a):
+        return None
+    from coordinator.outputs.rerun import RerunObserver, RerunTarget
+
+    save = a.rerun_save
+    return RerunObserver(
+        RerunTarget(spawn=a.rerun, connect=a.rerun_connect, save=save.resolve() if save else None)
+    )
+
+
+def check_view(a: argparse.Namespace) -> bool:
+    """Whether the options ask for the live view; ConfigError for a bad address or file name,
+    or when rerun-sdk is missing (with the install command)."""
+    spawn, connect, save = a.rerun, a.rerun_connect, a.rerun_save
+    if not (spawn or connect or save):
+        return False
+    env = getattr(a, "env_sources", None)
+    if spawn and connect:
+        raise ConfigError("--rerun and --rerun-connect: choose one (spawn a viewer or connect)")
+    try:
+        from coordinator.outputs.rerun import grpc_url, require_rerun
+
+        require_rerun("--rerun" if spawn else "--rerun-connect" if connect else "--rerun-save")
+    except ImportError as e:
+        raise ConfigError(str(e)) from None
+    if connect:
+        try:
+            grpc_url(connect)
+        except ValueError as e:
+            where = source("--rerun-connect", "rerun_connect", connect, env)
+            raise ConfigError(f"{where}: {e}") from None
+    if save is not None and save.suffix != ".rrd":
+        where = source("--rerun-save", "rerun_save", save, env)
+        raise ConfigError(f"{where}: {str(save)!r} is not a .rrd file name")
+    return True
+
+
+def add_config_option(p: argparse.ArgumentParser) -> None:
+    """``--config FILE``: a scenario file (:mod:`coordinator.cli.configfile`)."""
+    p.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        default=None,
+        help="a scenario file (YAML, TOML, or a run's results.json): its settings, which the "
+        "options given here override",
+    )
+
+
+def check_loss(flag: str, dest: str, value: float, env: object) -> None:
+    """A loss is a fraction 0..1 (every loss: options, fault schedules, swarm fault)."""
+    if 0.0 <= value <= 1.0:
+        return
+    where = source(flag, dest, value, env)  # type: ignore[arg-type]
+    hint = f" ({value:g} % is {value / 100:g})" if 1.0 < value <= 100.0 else ""
+    raise ConfigError(f"{where}: invalid value {value!r}: a loss is a fraction 0..1{hint}")
 
 
 def config_from_args(a: argparse.Namespace, solver: str = "gbp") -> RunConfig:
@@ -82,7 +299,6 @@ def config_from_args(a: argparse.Namespace, solver: str = "gbp") -> RunConfig:
         ("--iters", a.iters, a.iters >= 1),
         ("--dropout", a.dropout, 0.0 <= a.dropout <= 1.0),
         ("--outliers", a.outliers, 0.0 <= a.outliers <= 1.0),
-        ("--comm-loss", a.comm_loss, 0.0 <= a.comm_loss <= 1.0),
         ("--comm-range", a.comm_range, a.comm_range is None or a.comm_range >= 0.0),
         ("--lambda-max", a.lambda_max, a.lambda_max > 0.0),
         ("--window", a.window, a.window is None or a.window >= 2),
@@ -92,6 +308,7 @@ def config_from_args(a: argparse.Namespace, solver: str = "gbp") -> RunConfig:
         if not ok:
             where = source(name, name[2:].replace("-", "_"), value, env)
             raise ConfigError(f"{where}: invalid value {value!r}")
+    check_loss("--comm-loss", "comm_loss", a.comm_loss, env)
     parts = parse_partitions(a.partitions)
     for g in parts:
         for r in g:
@@ -180,7 +397,7 @@ def print_faults(res: dict, console: Console | None = None) -> None:
         span = f"steps {f['from_step']}..{'end' if f['to_step'] is None else f['to_step']}"
         if f["kind"] in ("restart", "unpause"):
             span = f"step {f['from_step']}"
-        shown = ("loss_percent", "delay_ms", "jitter_ms", "groups", "layer")
+        shown = ("loss", "delay_ms", "jitter_ms", "groups", "layer")
         extra = {k: v for k, v in f.items() if k in shown}
         console.print(
             f"fault {f['id']}: {f['kind']} robots {f['robots']} {span} {extra or ''}"

@@ -21,6 +21,7 @@ from coordinator.cli.options import (
     named_tasks,
     print_faults,
     progress_bar,
+    run_observers,
 )
 from coordinator.runs.result import print_report
 
@@ -30,28 +31,65 @@ def add(sub) -> argparse.ArgumentParser:  # noqa: ANN001
     the environment may set)."""
     pr = sub.add_parser("run", help="the emulator: coordinator + N swarm-agent processes")
     add_run_options(pr)
-    pr.add_argument("--mode", choices=["lockstep", "async"], default="lockstep")
-    pr.add_argument("--rate", type=float, default=20.0, help="async: iterations per second")
-    pr.add_argument("--faults", type=Path, default=None, help="a YAML fault schedule")
+    pr.add_argument(
+        "--mode",
+        choices=["lockstep", "async"],
+        default="lockstep",
+        help="lockstep: every robot iterates when told (the same estimates as swarm sim); "
+        "async: each at its own rate",
+    )
+    pr.add_argument(
+        "--rate", type=float, default=20.0, help="async: iterations per second per robot [1/s]"
+    )
+    pr.add_argument(
+        "--faults", type=Path, default=None, help="a YAML fault schedule (default: none)"
+    )
     pr.add_argument(
         "--spawn",
         choices=["fork", "exec"],
         default=None,
-        help="how agents start: forked from one warmed parent (default on Linux) or each "
-        "as a new swarm-agent command",
+        help="how agents start: forked from one warmed parent, or each as a new swarm-agent "
+        "command (default: fork on Linux, else exec)",
     )
     pr.set_defaults(func=cmd_run)
-    pc = sub.add_parser("coordinator", help="the coordinator process (for compose)")
+    pc = sub.add_parser(  # internal (compose's coordinator service): not listed in swarm --help
+        "coordinator",
+        description="the coordinator as its own process (compose's coordinator service); "
+        "every option is also a SWARM_* environment variable",
+    )
     add_run_options(pc)
-    pc.add_argument("--run", default="run")
-    pc.add_argument("--connect", action="append", default=None, help="router endpoint")
-    pc.add_argument("--zenoh-mode", choices=["client", "peer"], default="client")
-    pc.add_argument("--run-mode", choices=["lockstep", "async"], default="lockstep")
-    pc.add_argument("--rate", type=float, default=20.0)
-    pc.add_argument("--join-timeout", type=float, default=120.0)
-    pc.add_argument("--report-timeout", type=float, default=60.0)
+    pc.add_argument("--run", default="run", help="the run's name (its Zenoh keys and folder)")
+    pc.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        help="router endpoint, repeatable (default: tcp/127.0.0.1:7447)",
+    )
+    pc.add_argument(
+        "--zenoh-mode", choices=["client", "peer"], default="client", help="Zenoh session mode"
+    )
+    pc.add_argument(
+        "--run-mode",
+        choices=["lockstep", "async"],
+        default="lockstep",
+        help="as swarm run's --mode",
+    )
+    pc.add_argument(
+        "--rate", type=float, default=20.0, help="async: iterations per second per robot [1/s]"
+    )
+    pc.add_argument(
+        "--join-timeout", type=float, default=120.0, help="wait for every robot to join [s]"
+    )
+    pc.add_argument(
+        "--report-timeout",
+        type=float,
+        default=60.0,
+        help="wait for a robot's report before it counts as lost [s]",
+    )
     pc.add_argument("--router-timeout", type=float, default=30.0, help=ROUTER_TIMEOUT_HELP)
-    pc.add_argument("--faults", type=Path, default=None, help="a YAML fault schedule")
+    pc.add_argument(
+        "--faults", type=Path, default=None, help="a YAML fault schedule (default: none)"
+    )
     pc.add_argument(
         "--fault-backend",
         choices=["auto", "docker", "none"],
@@ -71,15 +109,22 @@ def cmd_run(a: argparse.Namespace) -> int:
     cfg = dataclasses.replace(cfg, mode=a.mode, rate_hz=a.rate)
     faults = load_faults(a, cfg)
     out = a.out or default_out("run")
+    observer = run_observers(a, out)
     with progress_bar(console) as prog:
         progress = named_tasks(prog)
-        res = run_emulator(cfg, out, progress=progress, faults=faults, spawn=a.spawn)
+        res = run_emulator(
+            cfg, out, progress=progress, faults=faults, spawn=a.spawn, observer=observer
+        )
     path = res.write(out)
     print_report(res, console)
     if res.extra.get("left"):
         console.print(f"robots that left: {res.extra['left']}")
     print_faults(res.to_json(), console)
-    console.print(f"results: {path}  logs: {out / 'logs'}")
+    console.print(f"results: {path}  trajectories: {out / 'tum'}  logs: {out / 'logs'}")
+    if a.mcap:
+        console.print(f"ROS 2 recording: {a.mcap}")
+    if a.rerun_save:
+        console.print(f"recording: {a.rerun_save} (open it with: rerun {a.rerun_save})")
     return 0
 
 
@@ -113,6 +158,7 @@ def cmd_coordinator(a: argparse.Namespace) -> int:
     schedule = load_faults(a, cfg)
     backend = make_backend(a.fault_backend, {f.kind for f in schedule})
     injector = FaultInjector(schedule, cfg.world.robots, backend)
+    observer = run_observers(a, (a.out or Path("runs")) / a.run)
     try:
         wait_for_router(tuple(a.connect), a.router_timeout, a.connect_from_env or "--connect")
     except RouterUnreachableError as e:
@@ -129,6 +175,7 @@ def cmd_coordinator(a: argparse.Namespace) -> int:
         join_timeout_s=a.join_timeout,
         report_timeout_s=a.report_timeout,
         faults=injector,
+        observer=observer,
     )
     try:
         res = coord.execute()

@@ -202,6 +202,26 @@ def swarm_env(a: argparse.Namespace, run: str, faults_in_container: str | None) 
         env["SWARM_PARTITIONS"] = a.partitions
     if faults_in_container:
         env["SWARM_FAULTS"] = faults_in_container
+    env |= view_env(a, run)
+    return env
+
+
+#: Where the containers record ``--rerun-save`` (the host's ``OUT/view.rrd``).
+VIEW_IN_CONTAINER = "/runs/{run}/view.rrd"
+#: The viewer that ``compose-run --rerun`` spawns on the host, as the containers reach it.
+HOST_VIEWER = "rerun+http://host.docker.internal:{port}/proxy"
+
+
+def view_env(a: argparse.Namespace, run: str) -> dict[str, str]:
+    """The coordinator's SWARM_RERUN_* of compose-run's ``--rerun`` (a viewer on the host),
+    ``--rerun-connect`` and ``--rerun-save`` (recorded in the run's folder)."""
+    env: dict[str, str] = {}
+    if getattr(a, "rerun", False):
+        env["SWARM_RERUN_CONNECT"] = HOST_VIEWER.format(port=9876)
+    elif getattr(a, "rerun_connect", None):
+        env["SWARM_RERUN_CONNECT"] = a.rerun_connect
+    if getattr(a, "rerun_save", None) is not None:
+        env["SWARM_RERUN_SAVE"] = VIEW_IN_CONTAINER.format(run=run)
     return env
 
 

@@ -18,7 +18,6 @@ import numpy as np
 
 import protocol as P
 from agent import window
-from agent.gbp import keys as K
 from agent.gbp.graph import FactorGraph, IterStats
 from agent.gbp.settings import GBPSettings
 from agent.robot import Robot
@@ -100,11 +99,7 @@ class Swarm:
 
     def pose_info(self) -> np.ndarray:
         """Each robot's belief information of its current pose, (N, d, d)."""
-        out = []
-        for r in self.robots:
-            vs = self.graph.vars[r.group.name]
-            out.append(vs.t["b_lam"][vs.index[K.var_key(K.V_T_WB, r.id, r.t)]])
-        return np.stack(out)
+        return np.stack([r.pose_info() for r in self.robots])
 
 
 @dataclass

@@ -1,4 +1,5 @@
-"""Runs on MR.CLAM (Table II): in process, their results and their output files.
+"""Runs on MR.CLAM (Table II): in process, and their results (the output files:
+:mod:`coordinator.outputs.mrclam`).
 
 :func:`run_inproc` drives the replay (:class:`coordinator.world.mrclam.MrclamScenario`) with
 the one schedule, robots on a shared graph sliding their windows together; the emulator
@@ -10,7 +11,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -23,7 +23,7 @@ from coordinator.runs.observe import Observer
 from coordinator.runs.result import RunResult
 from coordinator.world.channel import Channel, ChannelConfig
 from coordinator.world.datasets.mrclam import PlanarDataset
-from coordinator.world.mrclam import MrclamConfig, MrclamScenario, load, xytheta_to_se2
+from coordinator.world.mrclam import MrclamConfig, MrclamScenario, load
 from coordinator.world.scenario import Estimates
 
 ESTIMATE_TAKEN = "each T_WB[k] when it leaves the window; the last window at the end"
@@ -121,69 +121,3 @@ def run_inproc(
     if observer is not None:
         observer.close(res, sc.truth())
     return res
-
-
-# ------------------------------------------------------------------------------ outputs
-def yaw_quaternion(theta: np.ndarray) -> np.ndarray:
-    """(qx, qy, qz, qw) of a rotation by ``theta`` about z."""
-    h = 0.5 * np.asarray(theta)
-    z = np.zeros_like(h)
-    return np.stack([z, z, np.sin(h), np.cos(h)], -1)
-
-
-def write_tum(path: Path, times: np.ndarray, T: np.ndarray) -> None:
-    """TUM trajectory file (``timestamp x y z qx qy qz qw``, z = 0) of SE(2) poses."""
-    p = SE2.to_xytheta(T)
-    q = yaw_quaternion(p[:, 2])
-    rows = np.column_stack([times, p[:, 0], p[:, 1], np.zeros(len(p)), q])
-    np.savetxt(path, rows, fmt="%.9f", delimiter=" ")
-
-
-def write_outputs(out_dir: Path, res: RunResult, ds: PlanarDataset) -> dict[str, Path]:
-    """results.json, TUM files per robot (estimate and ground truth) and a PNG plot."""
-    paths = {"results": res.write(out_dir)}
-    assert res.estimates is not None
-    tum = out_dir / "tum"
-    tum.mkdir(exist_ok=True)
-    for i, r in enumerate(ds.robots):
-        write_tum(tum / f"robot{r.subject}_est.tum", ds.times, res.estimates.T_WB[i])
-        write_tum(tum / f"robot{r.subject}_gt.tum", ds.times, xytheta_to_se2(r.gt))
-    paths["tum"] = tum
-    paths["plot"] = plot_trajectories(out_dir / "trajectories.png", res, ds)
-    return paths
-
-
-def plot_trajectories(path: Path, res: RunResult, ds: PlanarDataset) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    assert res.estimates is not None
-    T_WB = res.estimates.T_WB
-    n = len(ds.robots)
-    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.4), squeeze=False)
-    lm = np.stack([xy for xy, _ in ds.landmarks.values()]) if ds.landmarks else np.zeros((0, 2))
-    cfg = res.config
-    for i, (ax, r) in enumerate(zip(axes[0], ds.robots, strict=True)):
-        e = T_WB[i, :, :2, 2]
-        ate = float(np.sqrt(np.mean(np.sum((e - r.gt[:, :2]) ** 2, -1))))
-        ax.plot(r.gt[:, 0], r.gt[:, 1], "k-", lw=1.0, label="ground truth")
-        ax.plot(e[:, 0], e[:, 1], "-", color="tab:red", lw=1.0, label="GBP")
-        if len(lm):
-            ax.plot(lm[:, 0], lm[:, 1], "b^", ms=4, label="landmarks")
-        ax.set_title(f"robot {r.subject}: ATE {ate:.3f} m")
-        ax.set_aspect("equal")
-        ax.set_xlabel("x [m]")
-        if i == 0:
-            ax.set_ylabel("y [m]")
-            ax.legend(loc="best", fontsize=7)
-    fig.suptitle(
-        f"MR.CLAM, window {cfg['window']}, calib {'on' if cfg['calib'] else 'off'}, "
-        f"calib noise {'on' if cfg['calib_noise'] else 'off'}: "
-        f"RMSE ATE {res.final['T_WB']['ate_m']:.3f} m"
-    )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

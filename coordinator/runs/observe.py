@@ -26,7 +26,9 @@ class StepView:
     ids), ``truth`` of the same robots, ``sensing`` the step's measurements (robot order,
     every robot), ``up`` the channel's link state of the step (N, N), ``metrics`` the
     results schema's ``M``. ``info`` (where known) the information matrix of each robot's
-    current pose in its tangent space, (len(robots), d, d).
+    current pose in its tangent space, (len(robots), d, d). ``loss`` (where known) the
+    channel's drop probability of the step's batches, faults included: one for every link,
+    or (N, N) per link (None: the config's ``comm_loss``).
     """
 
     step: int
@@ -37,6 +39,7 @@ class StepView:
     up: np.ndarray
     metrics: dict[str, Any]
     info: np.ndarray | None = None
+    loss: float | np.ndarray | None = None
 
 
 @dataclass
@@ -55,6 +58,11 @@ class Observer:
 
     def start(self, config: dict[str, Any], n: int) -> None:
         """Before the first step: the run's config and its number of robots."""
+
+    def agent_settings(self) -> dict[str, Any]:
+        """Settings the coordinator adds to every agent's JoinReply (after :meth:`start`),
+        e.g. a live view's ``{"view": ...}`` (:mod:`agent.view`)."""
+        return {}
 
     def iteration(self, view: IterationView) -> None:
         """After every iteration."""
@@ -79,6 +87,12 @@ class Observers(Observer):
     def start(self, config: dict[str, Any], n: int) -> None:
         for o in self.members:
             o.start(config, n)
+
+    def agent_settings(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for o in self.members:
+            out |= o.agent_settings()
+        return out
 
     def iteration(self, view: IterationView) -> None:
         for o in self.members:

@@ -153,7 +153,8 @@ class Coordinator:
                     "instance": self.instance,
                 },
                 "robot": {"window": self.world.window, "window_prior": self.world.window_prior},
-            },
+            }
+            | self.observer.agent_settings(),
         )
         with self._lock:
             slot = self.slots[rid]
@@ -473,8 +474,15 @@ class Coordinator:
                     sensing=self.sensing_log[t - 1],
                     up=self.channel.up.copy(),
                     metrics=history[-1]["metrics"],
+                    loss=self.channel.loss_of(*np.ogrid[: self.n, : self.n]),
+                    info=self._pose_info(robots),
                 )
             )
+
+    def _pose_info(self, robots: list[int]) -> np.ndarray | None:
+        """The current pose's belief information the robots reported (None: one did not)."""
+        info = [self.slots[r].estimates.get("T_WB_info") for r in robots]
+        return None if any(x is None for x in info) else np.stack(info)
 
     def run_lockstep(self) -> list[dict[str, Any]]:
         """The schedule's events over Zenoh: ``Iterate`` names, per robot, the senders whose

@@ -81,11 +81,11 @@ def spawn_method(spawn: str | None) -> str:
 
 def agent_env() -> dict[str, str]:
     """An agent's environment: this one without ``SWARM_*`` settings (the command line
-    says everything), BLAS limited to one thread."""
-    from agent.envsettings import ONE_BLAS_THREAD
+    says everything), BLAS and numba limited to one thread."""
+    from agent.envsettings import ONE_THREAD
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}
-    return env | ONE_BLAS_THREAD
+    return env | ONE_THREAD
 
 
 def spawn_agent(
@@ -136,17 +136,18 @@ def stop_all(procs: list[Any], grace_s: float = 5.0) -> None:
 def agent_peak_memory(log_dir: Path) -> dict[str, float]:
     """Median and largest peak resident memory of the agents (``VmHWM``), and the median of
     the memory each held alone at its end (``private_median``), from their bye events."""
-    import json
     import statistics
+
+    from agent.jsonlog import read
 
     peaks, private = [], []
     for path in sorted(log_dir.glob("agent-*.jsonl")):
-        for line in path.read_text().splitlines():
-            rec = json.loads(line)
-            if rec.get("kind") == "bye" and "max_rss_mb" in rec:
-                peaks.append(float(rec["max_rss_mb"]))
-                if rec.get("private_mb") is not None:
-                    private.append(float(rec["private_mb"]))
+        for rec in read(path):
+            f = rec["fields"]
+            if rec["event"] == "bye" and "max_rss_mb" in f:
+                peaks.append(float(f["max_rss_mb"]))
+                if f.get("private_mb") is not None:
+                    private.append(float(f["private_mb"]))
     if not peaks:
         return {}
     out = {"median": statistics.median(peaks), "max": max(peaks), "agents": len(peaks)}

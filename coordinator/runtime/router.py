@@ -7,9 +7,11 @@ The configuration is the swarm's one session configuration (:mod:`agent.session`
 mode with the listen and connect endpoints given here; other routers given with --connect
 are retried in the background until they answer.
 
-Logs are JSON lines on stdout: "router up" with the endpoints and the router's id, one line
-per client/peer/router session opened or closed, and "router down". The process runs until
-SIGTERM or SIGINT, and closes its session on every way out.
+Logs are JSON lines on stdout in the swarm's one log schema (:mod:`agent.jsonlog`, source
+``router``): ``router_up`` with the endpoints and the router's id, ``transport_opened`` /
+``transport_closed`` per client/peer/router session, ``router_stopping`` and
+``router_down`` (``router_failed``, ``transport_error`` at level error). The process runs
+until SIGTERM or SIGINT, and closes its session on every way out.
 
 --health checks, without Zenoh, that the listen port accepts TCP connections (exit 0) or
 not (exit 1): cheap enough for a container health check every second.
@@ -17,27 +19,28 @@ not (exit 1): cheap enough for a container health check every second.
 
 from __future__ import annotations
 
-import argparse
-import json
 import signal
 import socket
 import sys
 import threading
-import time
 from collections.abc import Sequence
 from typing import Any
 
+from agent.envsettings import ArgumentParser, version
+from agent.jsonlog import JsonLog
 from agent.session import tcp_address, zenoh_config
 
 DEFAULT_ENDPOINT = "tcp/0.0.0.0:7447"
 DEFAULT_HEALTH_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
+_LOCK = threading.Lock()
+
+
 def log(event: str, **fields: Any) -> None:
-    """Write one JSON line to stdout."""
-    record = {"ts": round(time.time(), 6), "proc": "router", "event": event, **fields}
-    sys.stdout.write(json.dumps(record, default=str) + "\n")
-    sys.stdout.flush()
+    """Write one line of the log schema to stdout (the one at the time of the call)."""
+    with _LOCK:
+        JsonLog(None, "router", echo=sys.stdout).event(event, **fields)
 
 
 def health(endpoint: str, timeout: float = 1.0) -> int:
@@ -73,17 +76,17 @@ def run(listen: Sequence[str], connect: Sequence[str], lease_ms: int | None = No
                 t = event.transport
                 kind = str(event.kind).rsplit(".", 1)[-1].upper()  # SampleKind PUT/DELETE
                 log(
-                    "transport " + ("closed" if kind == "DELETE" else "opened"),
+                    "transport_" + ("closed" if kind == "DELETE" else "opened"),
                     zid=str(t.zid),
                     whatami=str(t.whatami).rsplit(".", 1)[-1].lower(),
                 )
             except Exception as exc:  # never let logging break the router
-                log("transport event", error=repr(exc))
+                log("transport_error", error=repr(exc))
 
         # Keep the reference: the listener lives as long as this object.
         listener = session.info.declare_transport_events_listener(on_transport)
         log(
-            "router up",
+            "router_up",
             zid=str(session.info.zid()),
             listen=list(listen),
             connect=list(connect),
@@ -92,28 +95,30 @@ def run(listen: Sequence[str], connect: Sequence[str], lease_ms: int | None = No
         while not stop.wait(1.0):
             pass
         del listener
-        log("router stopping", signal=got[0] if got else None)
+        log("router_stopping", signal=got[0] if got else None)
         return 0
     except Exception as exc:
-        log("router failed", error=repr(exc))
+        log("router_failed", error=repr(exc))
         return 1
     finally:
         if session is not None:
             session.close()
-            log("router down")
+            log("router_down")
         for s, handler in previous.items():
             signal.signal(s, handler)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m coordinator.runtime.router", description=(__doc__ or "").split("\n\n")[0]
+    p = ArgumentParser(
+        prog="python -m coordinator.runtime.router",
+        description="the swarm's Zenoh router (compose's router service)",
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s (gbp-swarm) {version()}")
     p.add_argument(
         "--listen",
         action="append",
         metavar="ENDPOINT",
-        help=f"endpoint to listen on, repeatable (default {DEFAULT_ENDPOINT})",
+        help=f"endpoint to listen on, repeatable (default: {DEFAULT_ENDPOINT})",
     )
     p.add_argument(
         "--connect",
@@ -126,7 +131,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--lease-ms",
         type=int,
         default=None,
-        help="transport lease in ms (how fast a frozen peer is declared gone; zenoh: 10000)",
+        help="transport lease [ms]: how fast a frozen peer is declared gone (default: none, "
+        "zenoh's 10000)",
     )
     p.add_argument(
         "--health",
@@ -138,7 +144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=None,
         help=f"endpoint for --health (default: the first --listen, else {DEFAULT_HEALTH_ENDPOINT})",
     )
-    p.add_argument("--timeout", type=float, default=1.0, help="seconds for --health")
+    p.add_argument("--timeout", type=float, default=1.0, help="--health: wait at most [s]")
     args = p.parse_args(argv)
     listen = args.listen or [DEFAULT_ENDPOINT]
     if args.health:

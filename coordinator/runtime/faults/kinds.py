@@ -7,7 +7,14 @@ from __future__ import annotations
 import contextlib
 from typing import TYPE_CHECKING, Any, ClassVar
 
-from coordinator.runtime.faults.values import FaultError, groups, layer, millis, percent, robot_list
+from coordinator.runtime.faults.values import (
+    FaultError,
+    fraction,
+    groups,
+    layer,
+    millis,
+    robot_list,
+)
 
 if TYPE_CHECKING:
     from coordinator.runtime.faults.injector import FaultInjector, Hooks, Impairments, Window
@@ -110,17 +117,17 @@ class Impairment(FaultKind):
 
 
 class Loss(Impairment):
-    """``loss: P``: percent of the robots' packets lost."""
+    """``loss: P``: the fraction (0..1) of the robots' packets lost."""
 
     name = "loss"
     extra = ("layer",)
     on_channel_how = "transport drops GBP batches (LinkState.impair)"
 
     def parse_value(self, entry: dict[str, Any], where: str) -> dict[str, Any]:
-        return {"loss": percent(entry["loss"], f"{where}.loss")}
+        return {"loss": fraction(entry["loss"], f"{where}.loss")}
 
     def describe(self, f: Fault) -> dict[str, Any]:
-        return {"loss_percent": 100.0 * f.loss, "layer": f.layer}
+        return {"loss": f.loss, "layer": f.layer}
 
     def add(self, f: Fault, imp: Impairments) -> None:
         imp.lose(f.robots, f.loss)

@@ -67,20 +67,26 @@ def millis(v: Any, where: str) -> float:
     return ms
 
 
-def percent(v: Any, where: str) -> float:
-    """A percentage 0..100 (a number or ``"25%"``) as a fraction."""
+def fraction(v: Any, where: str) -> float:
+    """A loss: a fraction 0..1, the one unit of every loss (``--comm-loss``, schedules,
+    ``swarm fault``); a percentage (``"25%"``, or a number above 1) is refused."""
     raw = v
-    if isinstance(v, str) and v.strip().endswith("%"):
-        v = v.strip()[:-1]
+    text = v.strip() if isinstance(v, str) else None
     try:
         if isinstance(v, bool):
             raise ValueError
-        p = float(v)
+        p = float(text[:-1] if text is not None and text.endswith("%") else v)
     except (TypeError, ValueError):
-        raise FaultError(f"{where}: {raw!r} is not a percentage (0-100)") from None
-    if not 0.0 <= p <= 100.0:
-        raise FaultError(f"{where}: must be a percentage in 0..100, got {raw!r}")
-    return p / 100.0
+        raise FaultError(f"{where}: {raw!r} is not a fraction 0..1") from None
+    if text is not None and text.endswith("%"):
+        raise FaultError(
+            f"{where}: {raw!r}: a loss is a fraction 0..1, not a percentage "
+            f"({p:g} % is {p / 100:g})"
+        )
+    if not 0.0 <= p <= 1.0:
+        hint = f" ({p:g} % is {p / 100:g})" if 1.0 < p <= 100.0 else ""
+        raise FaultError(f"{where}: must be a fraction 0..1, got {raw!r}{hint}")
+    return p
 
 
 def groups(v: Any, where: str, n: int) -> tuple[tuple[int, ...], ...]:
