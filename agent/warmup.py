@@ -68,9 +68,52 @@ def main(quiet: bool = False) -> None:
             )
     rng.uniform(0, np.arange(3, dtype=np.int64), 1, 2, 3)
     rng.uniform_edges(0, np.arange(3, dtype=np.int64), 1, 2, 3)
+    _phases()
     _done = True
     if not quiet:
         print(f"gbp-swarm: kernels ready ({time.perf_counter() - t0:.1f} s)")
+
+
+def _phases() -> None:
+    """The compiled factor and variable phases (:mod:`agent.kernels.phases`), serial and,
+    when numba has more than one thread, parallel: one robot, spatial and planar, with a
+    prior, calibration priors, odometry and an observation of a peer, iterated."""
+    import numba
+
+    import protocol as P
+    from agent.gbp import phases
+    from agent.gbp.settings import GBPSettings
+    from agent.robot import Robot
+
+    minima = [phases.PARALLEL_MIN] + ([1] if numba.get_num_threads() > 1 else [])
+    saved = phases.PARALLEL_MIN
+    try:
+        for planar in (False, True):
+            d, n = (3, 2) if planar else (6, 3)
+            eye = np.eye(n + 1)
+            prior = P.Prior(
+                start_pose=eye,
+                start_sigma=np.full(d, 0.1),
+                sensor_calib=eye,
+                sensor_sigma=np.full(d, 0.1),
+                marker_calib=np.zeros(n),
+                marker_sigma=np.full(n, 0.1),
+            )
+            r = Robot(0, prior, GBPSettings(seed=0))
+            z = np.array([2.0, 0.1]) if planar else np.array([2.0, 0.1, 0.05])
+            r.sense(
+                P.Sense(
+                    robot=0,
+                    step=1,
+                    odometry=P.Odometry(T=eye, sigma=np.full(d, 0.1)),
+                    observations=[P.Observation(target=1, z=z, sigma=np.full(len(z), 0.1))],
+                )
+            )
+            for k, minimum in enumerate(minima):
+                phases.PARALLEL_MIN = minimum
+                r.iterate(1, k)
+    finally:
+        phases.PARALLEL_MIN = saved
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.gbp.factor import FactorType
+from agent.kernels import factors as KF
 from agent.lie import LieGroup
 
 
@@ -17,6 +18,9 @@ class Between(FactorType):
     def __init__(self, group: LieGroup, kind: int, name: str) -> None:
         slots = (group, group)
         super().__init__(f"{name}_{group.name}", kind, slots, group.dim, {"Z": group.point_shape})
+
+    def kernel_code(self) -> tuple[int, tuple[int, ...]]:
+        return KF.BETWEEN, ()
 
     def linearise(self, X, c):
         g = self.slots[0]

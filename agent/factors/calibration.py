@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.gbp.factor import FactorType
+from agent.kernels import factors as KF
 from agent.lie import LieGroup
 
 
@@ -29,6 +30,9 @@ class SensorCalib(FactorType):
             group.dim,
             {"T_BS": group.point_shape} if fixed else {},
         )
+
+    def kernel_code(self) -> tuple[int, tuple[int, ...]]:
+        return KF.SENSOR_CALIB, (0, int(self.fixed))
 
     def linearise(self, X, c):
         g = self.slots[0]
@@ -55,6 +59,9 @@ class MarkerCalib(FactorType):
             point.dim,
             {"t_BM": point.point_shape} if fixed else {},
         )
+
+    def kernel_code(self) -> tuple[int, tuple[int, ...]]:
+        return KF.MARKER_CALIB, (0, int(self.fixed))
 
     def linearise(self, X, c):
         t_WM, T_WB = X[0], X[1]

@@ -26,6 +26,7 @@ import numpy as np
 
 from agent.gbp import keys
 from agent.gbp.factor import FactorType
+from agent.kernels import factors as KF
 from agent.lie import LieGroup
 
 MARGINAL_PRIOR_AUX = 0x100
@@ -41,6 +42,9 @@ class MarginalPrior(FactorType):
         consts = {f"Z{k}": s.point_shape for k, s in enumerate(slots)} | {"R": (m, m), "mu": (m,)}
         name = "marginal_prior_" + "_".join(s.name for s in slots)
         super().__init__(name, keys.F_WINDOW_PRIOR, tuple(slots), m, consts)
+
+    def kernel_code(self) -> tuple[int, tuple[int, ...]]:
+        return KF.MARGINAL, ()
 
     def linearise(self, X, c):
         deltas, blocks = [], []

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.gbp.factor import FactorType
+from agent.kernels import factors as KF
 from agent.lie import LieGroup
 from agent.measurements import MeasurementModel
 
@@ -33,6 +34,11 @@ class Observes(FactorType):
             m,
             {"z": (m,), "m": point.point_shape} if landmark else {"z": (m,)},
         )
+
+    def kernel_code(self) -> tuple[int, tuple[int, ...]]:
+        if not self.model.kernel:
+            return KF.NUMPY, ()
+        return KF.OBSERVES, (self.model.kernel, 0, int(self.landmark), self.group.acts_on.dim)
 
     def linearise(self, X, c):
         m = c["m"] if self.landmark else X[1]

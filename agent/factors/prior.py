@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from agent.gbp.factor import FactorType
+from agent.kernels import factors as KF
 from agent.lie import LieGroup
 
 
@@ -12,6 +13,9 @@ class Prior(FactorType):
         super().__init__(
             f"{name}_{group.name}", kind, (group,), group.dim, {"Z": group.point_shape}
         )
+
+    def kernel_code(self) -> tuple[int, tuple[int, ...]]:
+        return KF.PRIOR, ()
 
     def linearise(self, X, c):
         g = self.slots[0]

@@ -45,6 +45,12 @@ class FactorType(ABC):
     def dim(self) -> int:
         return sum(s.dim for s in self.slots)
 
+    def kernel_code(self) -> tuple[int, tuple[int, ...]]:
+        """The compiled linearisation of :mod:`agent.kernels.factors` that computes what
+        :meth:`linearise` does, and its integer parameters; ``(NUMPY, ())`` (0): none, the
+        engine calls :meth:`linearise`."""
+        return 0, ()
+
     @abstractmethod
     def linearise(
         self, X: list[np.ndarray], c: dict[str, np.ndarray]

@@ -30,19 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.gbp import keys
+from agent.gbp import keys, phases, reference
 from agent.gbp.factor import FactorType
-from agent.gbp.gaussian import (
-    energy_regulariser,
-    factor_joint,
-    factor_messages,
-    solve,
-    transport,
-    transport_by_step,
-)
 from agent.gbp.settings import GBPSettings
 from agent.gbp.table import Table
-from agent.kernels.rng import uniform_edges
 from agent.lie import LieGroup
 
 F2V, V2F = 0, 1
@@ -95,9 +86,11 @@ class EdgeStore:
         self.t = Table(cols)
         self.index: dict[int, int] = {}
         self._order: np.ndarray | None = None
+        self.generation = 0  # counts changes of order()
 
     def invalidate(self) -> None:
         self._order = None
+        self.generation += 1
 
     def order(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Edges with a local variable sorted by (variable, edge key); segment starts and
@@ -146,6 +139,15 @@ class IterStats:
 
 
 class FactorGraph:
+    #: Run the numpy reference phases (:mod:`agent.gbp.reference`) instead of the
+    #: compiled ones (tests compare the two).
+    reference: bool = False
+    #: Linearise in compiled code where a factor type has it (:mod:`agent.kernels.factors`,
+    #: about 30 % faster at N=64). Off by default: the numpy ``linearise`` with the rest of
+    #: the phase compiled is bitwise the reference, and the compiled one rounds differently
+    #: in the last bits, which some runs amplify (docs/design/kernels.md).
+    compiled_linearise: bool = False
+
     def __init__(self, settings: GBPSettings) -> None:
         self.s = settings
         self.vars: dict[str, VarStore] = {}
@@ -246,113 +248,24 @@ class FactorGraph:
     def _dropped(
         self, ekeys: np.ndarray, direction: int, step: int, it: int, p: float
     ) -> np.ndarray:
-        if p <= 0.0:
-            return np.zeros(len(ekeys), bool)
-        return uniform_edges(self.s.seed, ekeys, direction, step, it) < p
+        return reference.dropped(self, ekeys, direction, step, it, p)
 
     def _factor_phase(self, blk: FactorBlock, step: int, it: int, st: IterStats) -> None:
-        ft, t, s = blk.ftype, blk.t, self.s
-        if t.n == 0:
+        if blk.t.n == 0:
             return
-        st.n_factors += t.n
-        if ft.constant:
+        st.n_factors += blk.t.n
+        if blk.ftype.constant:
             return  # its message is fixed and already delivered
-        E_idx = t["edges"]
-        stores = [self.edges[sp.name] for sp in ft.slots]
-        ok = np.ones(t.n, bool)
-        for k, es in enumerate(stores):
-            ok &= es.t["v2f_in_ok"][E_idx[:, k]]
-        idx = np.flatnonzero(ok)
-        if len(idx) == 0:
-            return
-        st.n_active += len(idx)
-        eidx = [E_idx[idx, k] for k in range(len(stores))]
-        X = [es.t["v2f_in_pt"][e] for es, e in zip(stores, eidx, strict=True)]
-        consts = {k: t["c_" + k][idx] for k in ft.consts}
-        r, J = ft.linearise(X, consts)
-        L = t["L"][idx]
-        # energy, adaptive regulariser (eq. 11) and DCS weight (information scaled by s^2)
-        Lr, E, lam, w = energy_regulariser(
-            L, r, t["E_prev"][idx], t["lam"][idx], s, s.robust and ft.robust
-        )
-        t["lam"][idx] = lam
-        t["E_prev"][idx] = E
-        t["E"][idx] = E
-        st.energy += float(E.sum())
-        st.max_lambda = max(st.max_lambda, float(lam.max()))
-        # joint w J^T L J + lam I, -w J^T L r plus the incoming messages; then, per slot,
-        # joint minus its own incoming message, Schur onto the slot (one kernel each)
-        offs = blk.offs
-        if len(stores) == 1:  # a unary factor's message is its own potential
-            lam_j, eta_j = factor_joint(J, L, Lr, w, lam)
-            msgs = [(eta_j, lam_j)]
+        if self.reference:
+            reference.factor_phase(self, blk, step, it, st)
         else:
-            in_lam = [es.t["v2f_in_lam"][e] for es, e in zip(stores, eidx, strict=True)]
-            in_eta = [es.t["v2f_in_eta"][e] for es, e in zip(stores, eidx, strict=True)]
-            lam_j, eta_j = factor_joint(J, L, Lr, w, lam, in_lam, in_eta, offs)
-            msgs = factor_messages(lam_j, eta_j, in_lam, in_eta, offs)
-        for k, es in enumerate(stores):
-            e = eidx[k]
-            eta_m, lam_m = msgs[k]
-            et = es.t
-            et["f2v_out_pt"][e] = X[k]
-            et["f2v_out_eta"][e] = eta_m
-            et["f2v_out_lam"][e] = lam_m
-            et["f2v_out_ok"][e] = True
-            # local edges deliver at once, unless dropped (a factor's own edges all have
-            # their factor here; the dropout draws are keyed, so drawing only for the local
-            # ones decides exactly as drawing for all)
-            loc = np.flatnonzero(~et["remote"][e])
-            if len(loc) == 0:
-                continue
-            d = e[loc]
-            kept = ~self._dropped(et["key"][d], F2V, step, it, s.dropout_internal)
-            loc, d = loc[kept], d[kept]
-            et["f2v_in_pt"][d] = X[k][loc]
-            et["f2v_in_eta"][d] = eta_m[loc]
-            et["f2v_in_lam"][d] = lam_m[loc]
-            et["f2v_in_ok"][d] = True
+            phases.factor_phase(self, blk, step, it, st)
 
     def _variable_phase(self, name: str, step: int, it: int) -> None:
-        vs, es = self.vars[name], self.edges[name]
-        sp = vs.space
-        o, starts, vseg = es.order()
-        if len(o) == 0:
-            return
-        et = es.t
-        var_e = et["var"][o]
-        Xe = vs.t["point"][var_e]
-        ok = et["f2v_in_ok"][o]
-        eta, lam = transport(sp, et["f2v_in_pt"][o], et["f2v_in_eta"][o], et["f2v_in_lam"][o], Xe)
-        eta = np.where(ok[:, None], eta, 0.0)
-        lam = np.where(ok[:, None, None], lam, 0.0)
-        b_eta = np.add.reduceat(eta, starts, axis=0)
-        b_lam = np.add.reduceat(lam, starts, axis=0)
-        d = solve(b_lam, b_eta)
-        X = vs.t["point"][vseg]
-        Xn = sp.plus(X, d)
-        B = d if sp.euclidean else sp.jr_inv(d)  # (B unused for Euclidean spaces)
-        b_eta, b_lam = transport_by_step(sp, b_eta, b_lam, B, d)
-        seg_of_edge = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(o)]))
-        m_eta, m_lam = transport_by_step(sp, eta, lam, B, d, seg=seg_of_edge)
-        vs.t["point"][vseg] = Xn
-        vs.t["b_eta"][vseg] = b_eta
-        vs.t["b_lam"][vseg] = b_lam
-        out_eta = b_eta[seg_of_edge] - m_eta
-        out_lam = b_lam[seg_of_edge] - m_lam
-        Xo = Xn[seg_of_edge]
-        et["v2f_out_pt"][o] = Xo
-        et["v2f_out_eta"][o] = out_eta
-        et["v2f_out_lam"][o] = out_lam
-        et["v2f_out_ok"][o] = True
-        loc = np.flatnonzero(~et["remote"][o] & et["has_factor"][o])
-        dd = o[loc]
-        kept = ~self._dropped(et["key"][dd], V2F, step, it, self.s.dropout_internal)
-        loc, dd = loc[kept], dd[kept]
-        et["v2f_in_pt"][dd] = Xo[loc]
-        et["v2f_in_eta"][dd] = out_eta[loc]
-        et["v2f_in_lam"][dd] = out_lam[loc]
-        et["v2f_in_ok"][dd] = True
+        if self.reference:
+            reference.variable_phase(self, name, step, it)
+        else:
+            phases.variable_phase(self, name, step, it)
 
     # ------------------------------------------------------------------ sliding window
     def size(self) -> dict[str, int]:

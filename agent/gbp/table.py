@@ -8,13 +8,17 @@ import numpy as np
 
 
 class Table:
-    """Named numpy columns with a common row count ``n``; ``t[name]`` is the live view."""
+    """Named numpy columns with a common row count ``n``; ``t[name]`` is the live view.
+
+    ``version`` changes whenever rows are added or removed or the columns move (views
+    taken before are then stale: ``full(name)`` is the whole allocated column)."""
 
     def __init__(self, columns: dict[str, tuple[tuple[int, ...], Any, Any]]) -> None:
         """``columns``: name -> (row shape, dtype, fill value for new rows)."""
         self._spec = columns
         self._cap = 16
         self.n = 0
+        self.version = 0
         self._data = {
             k: np.full((self._cap,) + shape, fill, dtype=dt)
             for k, (shape, dt, fill) in columns.items()
@@ -29,6 +33,7 @@ class Table:
             new[: self.n] = self._data[k][: self.n]
             self._data[k] = new
         self._cap = cap
+        self.version += 1
 
     def append(self, count: int = 1, **values: Any) -> np.ndarray:
         """Append ``count`` rows (unnamed columns get their fill value); returns their indices."""
@@ -37,10 +42,15 @@ class Table:
         for k, v in values.items():
             self._data[k][self.n : self.n + count] = v
         self.n += count
+        self.version += 1
         return idx
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self._data[name][: self.n]
+
+    def full(self, name: str) -> np.ndarray:
+        """The whole allocated column (``capacity`` rows), valid until ``version`` changes."""
+        return self._data[name]
 
     def __contains__(self, name: str) -> bool:
         return name in self._data
@@ -60,4 +70,5 @@ class Table:
         remap = np.full(self.n, -1, dtype=np.int64)
         remap[kept] = np.arange(m)
         self.n = m
+        self.version += 1
         return remap

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.kernels import jit
+from agent.kernels import jit, jit_inline
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
@@ -87,3 +87,19 @@ def uniform_edges(seed: int, ekeys: np.ndarray, direction: int, step: int, it: i
     out = np.empty(rows.shape[1])
     uniform_kernel(rows, scal, _EDGE_WHICH, out)
     return out
+
+
+@jit_inline
+def uniform5(u, key):
+    """``keys.uniform(u[0], key, u[2], u[3], u[4])`` (uint64 bit patterns; ``u[1]`` is
+    ignored): the draw :func:`uniform_edges` makes for one edge, inside a kernel."""
+    h = _H0
+    for p in range(5):
+        v = key if p == 1 else u[p]
+        x = h ^ (v + _G)
+        x = x ^ (x >> _S30)
+        x = x * _M1
+        x = x ^ (x >> _S27)
+        x = x * _M2
+        h = x ^ (x >> _S31)
+    return np.float64(h >> _S11) * (1.0 / 9007199254740992.0)

@@ -12,6 +12,9 @@ class MeasurementModel(ABC):
 
     #: Name on the wire and on the command line.
     name: str
+    #: Its code in the compiled linearisation (:mod:`agent.kernels.factors`), 0 if it has
+    #: none (its factors are then linearised by :meth:`predict` in numpy).
+    kernel: int = 0
 
     @abstractmethod
     def dim(self, d: int) -> int:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from agent.kernels.factors import H_RANGE_BEARING
 from agent.lie.so2 import wrap
 from agent.measurements.base import MeasurementModel
 
@@ -40,6 +41,7 @@ def _h2(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 class RangeBearing(MeasurementModel):
     name = "range-bearing"
+    kernel = H_RANGE_BEARING
 
     def dim(self, d: int) -> int:
         return d

@@ -7,11 +7,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from agent.kernels.factors import H_RANGE
 from agent.measurements.base import MeasurementModel
 
 
 class RangeOnly(MeasurementModel):
     name = "range-only"
+    kernel = H_RANGE
 
     def dim(self, d: int) -> int:
         return 1
