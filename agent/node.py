@@ -47,7 +47,7 @@ from agent.envsettings import (  # noqa: E402
     source,
     version,
 )
-from agent.exchange import incoming, neighbours, outgoing  # noqa: E402
+from agent.exchange import encode_outgoing, incoming, outgoing_stacked  # noqa: E402
 from agent.gbp.settings import GBPSettings  # noqa: E402
 from agent.journal import Journal, JournalState, RestoreError, restore  # noqa: E402
 from agent.jsonlog import JsonLog  # noqa: E402
@@ -63,7 +63,6 @@ from agent.transport import (  # noqa: E402
     Inbox,
     LinkView,
     PeerCounts,
-    payload_bytes,
 )
 from agent.view import View, open_view  # noqa: E402
 
@@ -139,6 +138,7 @@ class Agent:
         self.iters_per_step = 30
         self._subs: list[Any] = []
         self._gbp_pubs: dict[str, Any] = {}
+        self._gbp_keys: dict[int, str] = {}  # peer -> the key of its batches from this robot
         self._token: Any = None
         self._pending_sense: dict[int, P.Sense] = {}
         self.dead: set[int] = set()  # peers whose liveliness token vanished
@@ -321,9 +321,25 @@ class Agent:
             self._dispatch(key, data)
 
     def _dispatch(self, key: str, data: bytes) -> None:
+        if self._take_gbp(key, data):
+            return
         msg = self._decode(key, data)
         if msg is not None:
             self._dispatch_msg(key, data, msg)
+
+    def _take_gbp(self, key: str, data: bytes) -> bool:
+        """The fast path of a GBP batch from a known sender (:meth:`Inbox.take`): True if
+        it is stored; else it takes the full decode."""
+        got = self.inbox.take(key, data)
+        if got is None:
+            return False
+        sender, n_msgs = got
+        c = self.counts.get(sender)
+        if c is None:
+            c = self.counts[sender] = PeerCounts()
+        c.recv_msgs += n_msgs
+        c.recv_bytes += len(data)
+        return True
 
     def _dispatch_msg(self, key: str, data: bytes, msg: Any) -> None:
         if isinstance(msg, P.GbpBatch):
@@ -331,7 +347,7 @@ class Agent:
                 self.bad_inputs += 1
                 self.log.event("bad_input", key=key, sender=msg.sender, reason="receiver is not me")
                 return
-            self.inbox.add(msg)
+            self.inbox.add(msg, data, key)  # its key takes the fast path from now on
             c = self.counts.setdefault(msg.sender, PeerCounts())
             c.recv_msgs += msg.n_messages
             c.recv_bytes += len(data)
@@ -362,6 +378,8 @@ class Agent:
                 try:
                     key, data = self.q.get(timeout=timeout)
                     idle_deadline = time.monotonic() + self.cfg.idle_timeout_s
+                    if self._take_gbp(key, data):
+                        continue
                     msg = self._decode(key, data)
                     if isinstance(msg, P.Sense) and r.t >= 1:
                         self._report(r.t, k, None, final=True)  # estimates of the step just ended
@@ -469,32 +487,34 @@ class Agent:
         """One batch per neighbour (possibly empty), unless the channel drops it."""
         r = self.robot
         assert r is not None and self.id is not None
-        out = outgoing(r.graph, self.id, t, k)
+        out = encode_outgoing(outgoing_stacked(r.graph, self.id, t, k), self.id, t, k)
         sent_msgs = sent_bytes = dropped = payload = 0
         per_peer: dict[str, dict[str, int]] = {}
-        for peer in sorted(neighbours(r.graph, self.id)):
-            blocks = out.get(peer, [])
-            n_msgs = sum(b.n for b in blocks)
+        for i, peer in enumerate(out.receivers):  # every neighbour, in id order
+            n_msgs = out.messages[i]
             c = self.counts.setdefault(peer, PeerCounts())
             if not self.links.delivered(self.id, peer, t, k):
                 c.dropped_batches += 1
                 dropped += n_msgs
                 per_peer[str(peer)] = {"dropped": n_msgs}
                 continue
-            data = P.encode_gbp_batch(self.id, peer, t, k, blocks)
+            data = out.batch(i)
+            key = self._gbp_keys.get(peer)
+            if key is None:
+                key = self._gbp_keys[peer] = P.gbp_key(self.cfg.run, peer, self.id)
             delay = self.links.delay_s(self.id, peer, t, k)
             if delay > 0.0:
                 if self.delay_line is None:
                     self.delay_line = DelayLine(self._put_gbp)
-                self.delay_line.send(delay, P.gbp_key(self.cfg.run, peer, self.id), data)
+                self.delay_line.send(delay, key, data)
                 per_peer.setdefault(str(peer), {})["delay_ms"] = round(1e3 * delay, 3)
             else:
-                self._put_gbp(P.gbp_key(self.cfg.run, peer, self.id), data)
+                self._put_gbp(key, data)
             c.sent_msgs += n_msgs
             c.sent_bytes += len(data)
             sent_msgs += n_msgs
             sent_bytes += len(data)
-            size = payload_bytes(blocks)
+            size = 8 * out.floats[i]
             payload += size
             per_peer.setdefault(str(peer), {}).update(sent=n_msgs, bytes=len(data), payload=size)
         return sent_msgs, sent_bytes, dropped, payload, per_peer

@@ -5,7 +5,9 @@ neighbour per iteration (possibly empty, so the receiver knows the sender is don
 published with ``CongestionControl.BLOCK`` so that every loss is one the channel model
 chose; a batch the model drops is never put on the wire. Incoming: batches are buffered
 by (step, iteration) and released in order, so that a fast peer's next batch never leaks
-into the current iteration.
+into the current iteration. They are kept as their wire bytes, checked on arrival by
+:func:`protocol.gbpwire.scan` (the full pydantic check only for a sender's first batch and
+whatever the scan is not sure of) and stacked on release by :func:`protocol.gbpwire.gather`.
 """
 
 from __future__ import annotations
@@ -16,8 +18,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import protocol as P
-from agent.exchange import Block, Rows
+from agent.exchange import Block
 from agent.gbp.keys import uniform
+from protocol import gbpwire
 
 LOSS_TAG = 0x10551  # the channel model's tag (coordinator.world.channel uses the same)
 DELAY_TAG = 0xDE1A7  # per-batch jitter draws
@@ -108,26 +111,58 @@ class PeerCounts:
 
 
 class Inbox:
-    """Received batches by (step, iteration), released in order."""
+    """Received batches by (step, iteration), released in order.
+
+    A batch is stored as wire bytes :func:`protocol.gbpwire.scan` accepts, the latest per
+    (step, iteration, sender). :meth:`take` is the fast path, for batches on a key that
+    :meth:`add` was given (one per sender, after the full check); :meth:`add` takes a
+    batch :func:`protocol.decode` accepted."""
+
+    #: Most keys remembered for the fast path (one per sender).
+    MAX_KEYS = 4096
 
     def __init__(self) -> None:
-        self._by_iter: dict[tuple[int, int], dict[int, list[Rows]]] = defaultdict(dict)
+        self._by_iter: dict[tuple[int, int], dict[int, bytes]] = defaultdict(dict)
+        self._keys: dict[str, tuple[int, int]] = {}  # key -> its (sender, receiver)
 
-    def add(self, batch: P.GbpBatch) -> None:
-        self._by_iter[(batch.step, batch.iteration)][batch.sender] = list(batch.blocks)
+    def take(self, key: str, data: bytes) -> tuple[int, int] | None:
+        """Store ``data`` if it came on a key :meth:`add` was given and is a valid batch
+        (:func:`protocol.gbpwire.scan`) of that key's sender and receiver: returns (sender,
+        messages). None: not stored (the caller decodes it with :func:`protocol.decode`
+        and ``check_key``, and hands a valid batch to :meth:`add`)."""
+        ids = self._keys.get(key)
+        if ids is None or type(data) is not bytes:
+            return None
+        h = gbpwire.scan(data)
+        if h is None or h.sender != ids[0] or h.receiver != ids[1]:
+            return None
+        self._by_iter[(h.step, h.iteration)][h.sender] = data
+        return h.sender, h.messages
+
+    def add(self, batch: P.GbpBatch, data: bytes | None = None, key: str | None = None) -> None:
+        """Store a batch :func:`protocol.decode` accepted; ``data``: its bytes, if at hand.
+        ``key``: the key it came on, which ``check_key`` accepted for it, addressed to this
+        robot: later batches on that key take :meth:`take`."""
+        if data is None or gbpwire.scan(data) is None:  # no bytes, or not in our layout
+            data = P.encode_gbp_batch(
+                batch.sender, batch.receiver, batch.step, batch.iteration, batch.blocks
+            )
+        self._by_iter[(batch.step, batch.iteration)][batch.sender] = bytes(data)
+        if key is not None and len(self._keys) < self.MAX_KEYS:
+            self._keys[key] = (batch.sender, batch.receiver)
 
     def senders(self, step: int, it: int) -> set[int]:
         return set(self._by_iter.get((step, it), {}))
 
-    def release(self, upto: tuple[int, int]) -> list[Rows]:
-        """Blocks of every iteration up to and including ``upto``, in (iteration, sender)
-        order; they are removed from the inbox."""
-        out: list[Rows] = []
+    def release(self, upto: tuple[int, int]) -> list[gbpwire.Rows]:
+        """The messages of every iteration up to and including ``upto``, in (iteration,
+        sender) order, stacked by point shape, of each (edge, direction) only the last
+        (:func:`protocol.gbpwire.gather`); they are removed from the inbox."""
+        batches: list[bytes] = []
         for k in sorted(k for k in self._by_iter if k <= upto):
-            for s in sorted(self._by_iter[k]):
-                out.extend(self._by_iter[k][s])
-            del self._by_iter[k]
-        return out
+            by_sender = self._by_iter.pop(k)
+            batches.extend(by_sender[s] for s in sorted(by_sender))
+        return gbpwire.gather(batches)
 
 
 def payload_bytes(blocks: list[Block]) -> int:

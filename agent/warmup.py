@@ -69,6 +69,9 @@ def main(quiet: bool = False) -> None:
     rng.uniform(0, np.arange(3, dtype=np.int64), 1, 2, 3)
     rng.uniform_edges(0, np.arange(3, dtype=np.int64), 1, 2, 3)
     _phases()
+    from agent import exchange
+
+    exchange.warm()  # the GBP batches' send and receive path (protocol.gbpwire)
     _done = True
     if not quiet:
         print(f"gbp-swarm: kernels ready ({time.perf_counter() - t0:.1f} s)")
@@ -76,8 +79,9 @@ def main(quiet: bool = False) -> None:
 
 def _phases() -> None:
     """The compiled factor and variable phases (:mod:`agent.kernels.phases`), serial and,
-    when numba has more than one thread, parallel: one robot, spatial and planar, with a
-    prior, calibration priors, odometry and an observation of a peer, iterated."""
+    when numba has more than one thread, parallel, and the compiled linearisations called
+    one at a time: one robot, spatial and planar, with a prior, calibration priors,
+    odometry and observations of a peer, iterated and sliding its window."""
     import numba
 
     import protocol as P
@@ -99,21 +103,41 @@ def _phases() -> None:
                 marker_calib=np.zeros(n),
                 marker_sigma=np.full(n, 0.1),
             )
-            r = Robot(0, prior, GBPSettings(seed=0))
+            # a window of 2 over 3 steps: one slide, whose marginalisation linearises
+            # each factor type one instance at a time (agent.gbp.phases.linearise)
+            r = Robot(0, prior, GBPSettings(seed=0), window=2)
             z = np.array([2.0, 0.1]) if planar else np.array([2.0, 0.1, 0.05])
-            r.sense(
-                P.Sense(
-                    robot=0,
-                    step=1,
-                    odometry=P.Odometry(T=eye, sigma=np.full(d, 0.1)),
-                    observations=[P.Observation(target=1, z=z, sigma=np.full(len(z), 0.1))],
-                )
-            )
-            for k, minimum in enumerate(minima):
-                phases.PARALLEL_MIN = minimum
-                r.iterate(1, k)
+            for t in (1, 2, 3):
+                obs = [P.Observation(target=1, z=z, sigma=np.full(len(z), 0.1))]
+                odo = P.Odometry(T=eye, sigma=np.full(d, 0.1))
+                r.sense(P.Sense(robot=0, step=t, odometry=odo, observations=obs))
+                for k, minimum in enumerate(minima):
+                    phases.PARALLEL_MIN = minimum
+                    r.iterate(t, k)
     finally:
         phases.PARALLEL_MIN = saved
+    _linearise_each()
+
+
+def _linearise_each() -> None:
+    """Every factor type's compiled linearisation called from Python, one instance (as a
+    window's marginalisation calls them, :func:`agent.gbp.phases.linearise`)."""
+    from agent.factors import for_group
+    from agent.gbp import phases
+    from agent.lie import SE2, SE3
+    from agent.measurements import MODELS
+
+    for group in (SE3, SE2):
+        F = for_group(group)
+        types = [F.pose_prior, F.marker_prior, F.odometry, F.sensor_calib]
+        types += [F.sensor_calib_fixed, F.marker_calib, F.marker_calib_fixed]
+        types += [F.observes(m) for m in MODELS] + [F.landmark(m) for m in MODELS]
+        for ft in types:
+            X = [sp.identity(1) if not sp.euclidean else np.ones((1, sp.dim)) for sp in ft.slots]
+            c = {}
+            for name, shape in ft.consts.items():
+                c[name] = np.eye(shape[0])[None] if len(shape) == 2 else np.ones((1, *shape))
+            phases.linearise(ft, X, c)
 
 
 if __name__ == "__main__":

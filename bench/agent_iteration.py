@@ -1,11 +1,13 @@
 """Benchmark: what one agent's iteration costs, part by part, without processes or Zenoh.
 
 Every robot gets its own graph, as in ``swarm-agent``; after each iteration its remote
-messages take the agent's own path (``exchange.outgoing``, ``protocol.encode_gbp_batch``,
-``protocol.decode``, ``Inbox``, ``exchange.incoming``) to the peer's
-graph in the same process, so the times are the CPU cost of each part with nothing else
-running. The world and GBP settings are those of ``swarm sim`` (all links up, no loss).
-Prints the median per agent-iteration over the last ``--window`` steps, in microseconds.
+messages take the agent's own path (``exchange.outgoing_stacked``,
+``exchange.encode_outgoing``, ``Inbox.take`` (``protocol.gbpwire.scan``; a sender's first
+batch ``protocol.decode`` and ``Inbox.add``), ``Inbox.release`` and ``exchange.incoming``)
+to the peer's graph in the same process, so the times are the CPU cost of each part with
+nothing else running (Zenoh's own work excluded). The world and GBP settings are those of
+``swarm sim`` (all links up, no loss). Prints the median per agent-iteration over the last
+``--window`` steps, in microseconds.
 
     python -m bench.agent_iteration --robots 64 --steps 50
 """
@@ -19,7 +21,7 @@ from collections import defaultdict
 import numpy as np
 
 import protocol as P
-from agent.exchange import incoming, neighbours, outgoing
+from agent.exchange import encode_outgoing, incoming, outgoing_stacked
 from agent.robot import Robot
 from agent.transport import Inbox
 from coordinator.world.simulated import World
@@ -40,6 +42,7 @@ def main(argv: list[str] | None = None) -> None:
     world = World(cfg.world)
     robots = [Robot(i, prior, cfg.gbp) for i, prior in enumerate(world.priors)]
     inboxes = [Inbox() for _ in robots]
+    keys: dict[tuple[int, int], str] = {}  # (receiver, sender) -> key (Zenoh gives it)
     times: dict[str, list[float]] = defaultdict(list)
     counts: list[int] = []
     clock = time.perf_counter
@@ -50,21 +53,24 @@ def main(argv: list[str] | None = None) -> None:
         timed = t > a.steps - a.window
         for k in range(a.iters):
             prev = (t, k - 1) if k > 0 else (t - 1, a.iters - 1)
-            wire: list[tuple[int, bytes]] = []
+            wire: list[tuple[int, str, bytes]] = []
             for r in robots:
                 t0 = clock()
                 incoming(r.graph, inboxes[r.id].release(prev))
                 t1 = clock()
                 r.iterate(t, k)
                 t2 = clock()
-                out = outgoing(r.graph, r.id, t, k)
+                out = outgoing_stacked(r.graph, r.id, t, k)
                 t3 = clock()
-                n_msgs = 0
-                for peer in sorted(neighbours(r.graph, r.id)):
-                    blocks = out.get(peer, [])
-                    n_msgs += sum(b.n for b in blocks)
-                    wire.append((peer, P.encode_gbp_batch(r.id, peer, t, k, blocks)))
+                enc = encode_outgoing(out, r.id, t, k)
+                batches = [enc.batch(i) for i in range(len(enc.receivers))]
                 t4 = clock()
+                for peer, data in zip(enc.receivers, batches, strict=True):
+                    key = keys.get((peer, r.id)) or keys.setdefault(
+                        (peer, r.id), P.gbp_key("bench", peer, r.id)
+                    )
+                    wire.append((peer, key, data))
+                n_msgs = sum(enc.messages)
                 if timed:
                     times["incoming"].append(t1 - t0)
                     times["gbp"].append(t2 - t1)
@@ -72,9 +78,13 @@ def main(argv: list[str] | None = None) -> None:
                     times["encode"].append(t4 - t3)
                     counts.append(n_msgs)
             per_robot: dict[int, float] = defaultdict(float)
-            for peer, data in wire:
+            for peer, key, data in wire:
                 t0 = clock()
-                inboxes[peer].add(P.decode(data))
+                inbox = inboxes[peer]
+                if inbox.take(key, data) is None:  # a sender's first batch: the full check
+                    msg = P.decode(data)
+                    P.check_key(msg, P.parse(key))
+                    inbox.add(msg, data, key)
                 per_robot[peer] += clock() - t0
             if timed:
                 times["decode"].extend(per_robot.get(r.id, 0.0) for r in robots)

@@ -4,11 +4,12 @@ markdown table.
 
     python -m bench.engine_speed --robots 64 --steps 50 --no-robust --lm
 
-Engines: ``reference`` (the numpy phases, :mod:`agent.gbp.reference`), ``compiled`` (the
-default: compiled phases, numpy linearisation; bitwise the reference) and
-``compiled-linearise`` (also the compiled linearisations). The engines run one after the
-other in this process, so every kernel is loaded before the first timing starts (a warm-up
-run of two steps). Numba's threads: as the process has them (``NUMBA_NUM_THREADS``).
+Engines: ``reference`` (the numpy phases, :mod:`agent.gbp.reference`),
+``numpy-linearise`` (compiled phases, each factor type's numpy linearisation: bitwise the
+reference) and ``compiled`` (the default: the compiled linearisations too). The engines
+run one after the other in this process, so every kernel is loaded before the first timing
+starts (a warm-up run of two steps). Numba's threads: as the process has them
+(``NUMBA_NUM_THREADS``).
 """
 
 from __future__ import annotations
@@ -24,8 +25,8 @@ from experiments.common import make_config
 
 ENGINES = {
     "reference": (True, False),
-    "compiled": (False, False),
-    "compiled-linearise": (False, True),
+    "numpy-linearise": (False, False),
+    "compiled": (False, True),
 }
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import shlex
 import subprocess
 import sys
@@ -379,6 +380,19 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def worker_threads(jobs: int) -> int:
+    """numba threads for each of ``jobs`` worker processes: the cores shared out, at least
+    one (more threads than cores make the parallel kernels' threads wait on each other)."""
+    return max(1, (os.cpu_count() or 1) // jobs)
+
+
+def set_threads(n: int) -> None:
+    """A worker process's numba threads (results do not depend on them)."""
+    import numba
+
+    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+
+
 def prefetch(calls: Sequence[tuple[Callable[..., Any], tuple, dict]], jobs: int, bar: Bar) -> None:
     """Run the cached runs ``calls`` (``(lm_run or gbp_run, args, kwargs)``, no bar) in
     ``jobs`` worker processes, so that the caller's own pass then reads every result from
@@ -387,7 +401,9 @@ def prefetch(calls: Sequence[tuple[Callable[..., Any], tuple, dict]], jobs: int,
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
+    ctx = multiprocessing.get_context("spawn")
+    init = {"initializer": set_threads, "initargs": (worker_threads(jobs),)}
+    with ProcessPoolExecutor(jobs, mp_context=ctx, **init) as ex:
         bar.start(f"{len(calls)} runs on {jobs} worker processes")
         futures = [ex.submit(fn, *args, **kw) for fn, args, kw in calls]
         for i, f in enumerate(as_completed(futures), 1):

@@ -4,7 +4,11 @@
 handful of runs made on commit be6f231: ``swarm`` command lines, and the whole-graph GBP and
 block Gauss-Seidel/SOR runs of Fig. 4 through the Python API. Each is run again here and
 compared within 1e-9 relative (the engine's arithmetic is the same; only where it is summed
-or multiplied in another order may the last bits differ).
+or multiplied in another order may the last bits differ). The compiled linearisations
+(``agent/kernels/factors.py``, 1.2e-15 from numpy's per factor) round differently from the
+numpy ones the runs were recorded with: measured, every run stays within 5e-13 but the
+120 s MR.CLAM one, whose 120 steps with a window carry it to 2.4e-9 (:data:`TOLERANCE`);
+with ``FactorGraph.compiled_linearise = False`` every GBP number is bitwise the recording.
 """
 
 from __future__ import annotations
@@ -19,22 +23,24 @@ from tests.conftest import dataset_path
 
 RECORDED = json.loads((Path(__file__).parent / "recorded" / "be6f231.json").read_text())
 REL = 1e-9
+#: Runs with their own bound (measured difference, see the module docstring).
+TOLERANCE = {"mrclam_120_calib_noise": 1e-8}
 #: Runs that take more than a few seconds (the MR.CLAM 120 s one: about 20 s).
 SLOW = {"mrclam_120_calib_noise"}
 
 
-def assert_close(got, want, where: str = "") -> None:
-    """Every number of ``want`` (nested dicts and lists) is in ``got`` within ``REL``."""
+def assert_close(got, want, where: str = "", rel: float = REL) -> None:
+    """Every number of ``want`` (nested dicts and lists) is in ``got`` within ``rel``."""
     if isinstance(want, dict):
         assert set(got) == set(want), f"{where}: keys {sorted(got)} != {sorted(want)}"
         for k in want:
-            assert_close(got[k], want[k], f"{where}.{k}")
+            assert_close(got[k], want[k], f"{where}.{k}", rel)
     elif isinstance(want, list):
         assert len(got) == len(want), f"{where}: {len(got)} entries, recorded {len(want)}"
         for i, (g, w) in enumerate(zip(got, want, strict=True)):
-            assert_close(g, w, f"{where}[{i}]")
+            assert_close(g, w, f"{where}[{i}]", rel)
     elif isinstance(want, float):
-        assert math.isclose(got, want, rel_tol=REL, abs_tol=1e-15), f"{where}: {got!r} != {want!r}"
+        assert math.isclose(got, want, rel_tol=rel, abs_tol=1e-15), f"{where}: {got!r} != {want!r}"
     else:
         assert got == want, f"{where}: {got!r} != {want!r}"
 
@@ -57,9 +63,10 @@ def test_swarm_command_gives_the_recorded_metrics(name, rec, tmp_path):
         argv[argv.index("{dataset}")] = str(data)
     assert cli.main([*argv, "--out", str(tmp_path)]) == 0
     res = json.loads((tmp_path / "results.json").read_text())
-    assert_close(res["initial"], rec["initial"], f"{name}.initial")
-    assert_close(res["final"], rec["final"], f"{name}.final")
-    assert_close([h["metrics"] for h in res["history"]], rec["history"], f"{name}.history")
+    rel = TOLERANCE.get(name, REL)
+    assert_close(res["initial"], rec["initial"], f"{name}.initial", rel)
+    assert_close(res["final"], rec["final"], f"{name}.final", rel)
+    assert_close([h["metrics"] for h in res["history"]], rec["history"], f"{name}.history", rel)
 
 
 def test_whole_graph_gbp_gives_the_recorded_metrics():
@@ -99,3 +106,18 @@ def test_block_gauss_seidel_gives_the_recorded_metrics(name):
     rec = RECORDED["python"][name]
     assert_close(res["history"], rec["history"], f"{name}.history")
     assert (res["accepted"], res["rejected"]) == (rec["accepted"], rec["rejected"])
+
+
+@pytest.mark.parametrize("name", ["sim_calib", "sim_nocalib_outliers_range"])
+def test_numpy_linearisation_gives_the_recordings_bitwise(name, tmp_path, monkeypatch):
+    """With the numpy linearisations the compiled phases are the recorded engine's
+    arithmetic: every number equal to the last bit."""
+    from agent.gbp.graph import FactorGraph
+    from coordinator import cli
+
+    monkeypatch.setattr(FactorGraph, "compiled_linearise", False)
+    rec = RECORDED["cli"][name]
+    assert cli.main([*rec["argv"], "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["final"] == rec["final"] and res["initial"] == rec["initial"]
+    assert [h["metrics"] for h in res["history"]] == rec["history"]

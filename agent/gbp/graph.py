@@ -142,11 +142,10 @@ class FactorGraph:
     #: Run the numpy reference phases (:mod:`agent.gbp.reference`) instead of the
     #: compiled ones (tests compare the two).
     reference: bool = False
-    #: Linearise in compiled code where a factor type has it (:mod:`agent.kernels.factors`,
-    #: about 30 % faster at N=64). Off by default: the numpy ``linearise`` with the rest of
-    #: the phase compiled is bitwise the reference, and the compiled one rounds differently
-    #: in the last bits, which some runs amplify (docs/design/kernels.md).
-    compiled_linearise: bool = False
+    #: Linearise in compiled code where a factor type has it (:mod:`agent.kernels.factors`;
+    #: False: its numpy ``linearise``, with the rest of the phase compiled, bitwise the
+    #: reference). The two round differently in the last bits (docs/design/kernels.md).
+    compiled_linearise: bool = True
 
     def __init__(self, settings: GBPSettings) -> None:
         self.s = settings
@@ -249,6 +248,16 @@ class FactorGraph:
         self, ekeys: np.ndarray, direction: int, step: int, it: int, p: float
     ) -> np.ndarray:
         return reference.dropped(self, ekeys, direction, step, it, p)
+
+    def linearise(
+        self, ft: FactorType, X: list[np.ndarray], c: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals and Jacobians of instances of ``ft`` as this graph's phases compute
+        them (compiled or numpy: :attr:`compiled_linearise`), for code outside the phases
+        that must agree with them to the last bit (the window's marginalisation)."""
+        if self.compiled_linearise and not self.reference:
+            return phases.linearise(ft, X, c)
+        return ft.linearise(X, c)
 
     def _factor_phase(self, blk: FactorBlock, step: int, it: int, st: IterStats) -> None:
         if blk.t.n == 0:

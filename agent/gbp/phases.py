@@ -13,6 +13,7 @@ at all (more than ``KMAX`` slots, a space without compiled transport) runs in
 from __future__ import annotations
 
 import functools
+import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -31,6 +32,10 @@ if TYPE_CHECKING:
 #: Elements (factors of a block, variables of a space) from which a call runs on every
 #: numba thread (fewer: the serial kernel, with no thread start-up to pay).
 PARALLEL_MIN = 512
+if os.environ.get("NUMBA_THREADING_LAYER") is None:
+    # numba's own pool: its idle threads sleep, where OpenMP's spin and, on a busy machine
+    # (another process on the other core), made a run twice as slow as one thread
+    numba.config.THREADING_LAYER = "workqueue"
 _MSG = ("f2v_out", "f2v_in", "v2f_out", "v2f_in")
 _NO_PRE = (np.zeros((0, 1)), np.zeros((0, 1, 1)), np.zeros(1, np.int64))
 _NO_CONST = np.zeros((1, 1))
@@ -295,3 +300,52 @@ def _variable_args(vs, es, ev, g, o, starts, vseg, s) -> list:  # noqa: ANN001
         es._teta,
         es._tlam,
     ]
+
+
+def linearise(ft: FactorType, X: list[np.ndarray], c: dict[str, np.ndarray]):  # noqa: ANN201
+    """``ft.linearise(X, c)`` by the compiled linearisation of ``ft`` (one call per
+    instance: for the few factors a window's marginalisation linearises, so that it sees
+    the residuals and Jacobians the engine's phases use); ``ft.linearise`` when ``ft`` has
+    none."""
+    lay = layout(ft, True)
+    if lay is None or lay.code == KF.NUMPY:
+        return ft.linearise(X, c)
+    k, m, n = len(ft.slots), ft.res_dim, len(X[0])
+    D = int(lay.offs[k])
+    r, J = np.empty((n, m)), np.empty((n, m, D))
+    W = KF.work(D)
+    pts = [_flat(np.ascontiguousarray(x, dtype=np.float64)) for x in X]
+    pts += [pts[0]] * (KP.KMAX - k)
+    consts = [_flat(np.ascontiguousarray(c[name], dtype=np.float64)) for name in ft.consts]
+    consts += [_NO_CONST] * (KP.CMAX - len(consts))
+    g, d, ints = lay.groups, lay.dims, lay.ints
+    erow = np.zeros(KP.KMAX, np.int64)
+    bad = 0
+    for i in range(n):
+        x = [p[i] for p in pts]
+        ri, Ji = r[i], J[i]
+        if lay.code == KF.PRIOR:
+            bad += KF.lin_prior(g[0], d[0], x[0], consts[0][i], ri, Ji, W)
+        elif lay.code == KF.BETWEEN:
+            bad += KF.lin_between(g[0], d[0], x[0], x[1], consts[0][i], ri, Ji, W)
+        elif lay.code == KF.SENSOR_CALIB:
+            fixed = bool(ints[1])
+            T_BS = consts[0][i] if fixed else x[2]
+            bad += KF.lin_sensor_calib(g[0], d[0], x[0], x[1], T_BS, fixed, ri, Ji, W)
+        elif lay.code == KF.MARKER_CALIB:
+            fixed = bool(ints[1])
+            t_BM = consts[0][i] if fixed else x[2]
+            bad += KF.lin_marker_calib(g[1], d[0], x[0], x[1], t_BM, fixed, ri, Ji, W)
+        elif lay.code == KF.OBSERVES:
+            landmark = bool(ints[2])
+            mpt = consts[1][i] if landmark else x[1]
+            bad += KF.lin_observes(
+                g[0], ints[3], ints[0], x[0], mpt, consts[0][i], landmark, ri, Ji, W
+            )
+        else:  # MARGINAL
+            erow[:k] = i
+            bad += KF.lin_marginal(
+                g, d, lay.offs, k, tuple(pts), erow, tuple(consts), i, m, ri, Ji, W
+            )
+    _singular(bad)
+    return r, J

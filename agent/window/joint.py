@@ -127,7 +127,7 @@ def local_marginal(graph, owner: int, leaving: list[int]) -> LocalMarginal | Non
             for key in vk[k][li].tolist():
                 var(sp, int(key))
         X = [np.stack([layout[int(key)][1] for key in vk[k][li]]) for k in range(len(ft.slots))]
-        r, J = ft.linearise(X, {c: t["c_" + c][li] for c in ft.consts})
+        r, J = graph.linearise(ft, X, {c: t["c_" + c][li] for c in ft.consts})
         L = t["L"][li]
         Lr = np.einsum("nij,nj->ni", L, r)
         w = np.ones(len(li))
