@@ -90,6 +90,12 @@ sys.exit(code)
 """
 
 
+def _cpu(r: dict) -> str:
+    """CPU of a ``sim`` row; none for ``run``: its agents are the fork server's children,
+    which this process's rusage does not see."""
+    return "-" if r["cmd"].startswith("swarm run") else f"{r['cpu']:.0f} ({r['sys']:.0f})"
+
+
 def _spec(text: str, steps: int) -> tuple[int, int]:
     """``N`` or ``N:T`` -> (N, T)."""
     n, _, t = text.partition(":")
@@ -116,7 +122,7 @@ def main(argv: list[str] | None = None) -> None:
     print("| --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(
-            f"| `{r['cmd']}` | {r['wall']:.1f} | {r['cpu']:.0f} ({r['sys']:.0f}) | "
+            f"| `{r['cmd']}` | {r['wall']:.1f} | {_cpu(r)} | "
             f"{r['rss_mb']:.0f} | {r['mem_peak_mb']:.0f} / {r['mem_rise_mb']:.0f} | "
             f"{r['ate']:.4f} |"
         )
