@@ -13,6 +13,7 @@ from agent.window import WINDOW_PRIORS
 from coordinator.cli.options import (
     ConfigError,
     add_config_option,
+    add_gbp_options,
     add_ros2_options,
     add_view_options,
     combine,
@@ -62,20 +63,7 @@ def add(sub) -> None:  # noqa: ANN001
         default=None,
         help="first grid time [s] (default: none, the first time every stream is defined)",
     )
-    pm.add_argument("--iters", type=int, default=30, help="GBP iterations per step [count]")
-    pm.add_argument("--seed", type=int, default=0, help="of GBP's dropout [integer]")
-    pm.add_argument(
-        "--dropout",
-        type=float,
-        default=0.3,
-        help="probability that a GBP message is dropped, internal and external [fraction 0..1]",
-    )
-    pm.add_argument(
-        "--robust",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="DCS kernel on the observation factors",
-    )
+    add_gbp_options(pm, seed_help="of GBP's dropout [integer]")
     pm.add_argument(
         "--backend",
         choices=["inproc", "zenoh"],

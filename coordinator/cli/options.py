@@ -42,27 +42,12 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     add_config_option(p)
     p.add_argument("--robots", type=int, default=16, help="robots in the swarm [count]")
     p.add_argument("--steps", type=int, default=20, help="motions of each robot [timesteps]")
-    p.add_argument("--iters", type=int, default=30, help="GBP iterations after each motion [count]")
-    p.add_argument(
-        "--seed", type=int, default=0, help="of the world, GBP's dropout and the channel [integer]"
-    )
+    add_gbp_options(p, seed_help="of the world, GBP's dropout and the channel [integer]")
     p.add_argument(
         "--calib",
         action=argparse.BooleanOptionalAction,
         default=True,
         help="estimate the extrinsics T_BS, t_BM",
-    )
-    p.add_argument(
-        "--robust",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="DCS kernel on the observation factors",
-    )
-    p.add_argument(
-        "--dropout",
-        type=float,
-        default=0.3,
-        help="probability that a GBP message is dropped, internal and external [fraction 0..1]",
     )
     p.add_argument(
         "--outliers",
@@ -332,6 +317,24 @@ def config_from_args(a: argparse.Namespace, solver: str = "gbp") -> RunConfig:
             comm_range=a.comm_range, loss=a.comm_loss, partitions=parts, seed=a.seed
         ),
         solver=solver,
+    )
+
+
+def add_gbp_options(p: argparse.ArgumentParser, seed_help: str) -> None:
+    """The options :func:`gbp_settings` reads: ``--iters --seed --robust --dropout``."""
+    p.add_argument("--iters", type=int, default=30, help="GBP iterations per step [count]")
+    p.add_argument("--seed", type=int, default=0, help=seed_help)
+    p.add_argument(
+        "--robust",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="DCS kernel on the observation factors",
+    )
+    p.add_argument(
+        "--dropout",
+        type=float,
+        default=0.3,
+        help="probability that a GBP message is dropped, internal and external [fraction 0..1]",
     )
 
 
