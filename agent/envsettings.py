@@ -83,8 +83,12 @@ KNOWN = {
     "SWARM_OUT",
     "SWARM_ROUTER_TIMEOUT",
     "SWARM_HEALTH_FILE",
+    "SWARM_CREDENTIALS",  # also the coordinator's
+    "SWARM_CREDENTIALS_WAIT",
+    "SWARM_BELIEF_CHECKS",
     # coordinator (every run option)
     "SWARM_ROBOTS",
+    "SWARM_PLACEMENT",
     "SWARM_STEPS",
     "SWARM_ITERS",
     "SWARM_SEED",
@@ -106,6 +110,7 @@ KNOWN = {
     "SWARM_REPORT_TIMEOUT",
     "SWARM_FAULT_BACKEND",
     "SWARM_CONFIG",
+    "SWARM_RESUME",
 }
 
 

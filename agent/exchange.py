@@ -4,7 +4,9 @@
 sends (after GBP's external dropout), grouped by the peer robot on the edge's other side,
 one :class:`Block` per variable space. :func:`incoming` stores received blocks into the
 graph. The transport decides which groups actually leave (the channel model) and puts them
-on the wire. Everything is stacked arrays: no Python work per message.
+on the wire. Everything is stacked arrays: no Python work per message. :class:`SenderCheck`
+says whether a received batch names only edges its sender holds a side of in this graph
+(the inbox's check at release, docs/design/security.md).
 
 The agent's send path is :func:`outgoing_stacked` (the same messages, every peer's rows
 stacked by space, gathered in one compiled call per space) and :func:`encode_outgoing`
@@ -265,6 +267,64 @@ def receive(
         math.prod(sp.point_shape),
         d,
     )
+
+
+class _Owners:
+    """Every edge of a graph, sorted by key: its variable's owner and the point signature
+    of its space (``p`` for (p,) points, ``-k`` for (k, k)), as of ``token``."""
+
+    def __init__(self, graph: FactorGraph, token: tuple) -> None:
+        self.token = token
+        ks, vo, sig = [], [], []
+        for es in graph.edges.values():
+            t = es.t
+            if t.n == 0:
+                continue
+            shape = es.space.point_shape
+            ks.append(t["key"])
+            vo.append(keys.var_owner(t["var_key"]))
+            sig.append(np.full(t.n, shape[0] if len(shape) == 1 else -shape[0], np.int64))
+        k = np.concatenate(ks) if ks else _NONE
+        o = np.argsort(k, kind="stable")
+        self.keys = np.ascontiguousarray(k[o], np.int64)
+        self.var_owner = np.ascontiguousarray(np.concatenate(vo)[o] if vo else _NONE, np.int64)
+        self.signature = np.ascontiguousarray(np.concatenate(sig)[o] if sig else _NONE)
+
+
+_OWNERS: weakref.WeakKeyDictionary[FactorGraph, _Owners] = weakref.WeakKeyDictionary()
+
+
+def _owners(graph: FactorGraph) -> _Owners:
+    token = tuple([es.t.version for es in graph.edges.values()])  # stores are never replaced
+    o = _OWNERS.get(graph)
+    if o is None or o.token != token:
+        o = _OWNERS[graph] = _Owners(graph, token)
+    return o
+
+
+class SenderCheck:
+    """Whether a peer's batch to robot ``me`` names only edges that peer (the batch's
+    sender) holds the sending side of, in ``graph`` as it is now
+    (:func:`protocol.gbpwire.check_owners`): a factor-to-variable message from one of the
+    sender's factors into one of ``me``'s variables, a variable-to-factor one from the
+    sender's variable into one of ``me``'s factors. An edge this graph does not have must
+    still carry the sender's factor (f2v) or ``me``'s (v2f) in its key; storing ignores its
+    message. ``epoch`` stays the same object while the graph's edges do
+    (:class:`agent.transport.Inbox` keeps its verdicts)."""
+
+    def __init__(self, graph: FactorGraph, me: int) -> None:
+        self.me = me
+        self._o = _owners(graph)
+        self.epoch: object = self._o
+
+    def __call__(self, data: bytes) -> gbpwire.Rejection | None:
+        """The verdict on one batch (its sender: the header's, which its key named)."""
+        return self.many([data])[0]
+
+    def many(self, data: list[bytes]) -> list[gbpwire.Rejection | None]:
+        """The verdicts on several batches, in one call."""
+        o = self._o
+        return gbpwire.check_owners(data, self.me, o.keys, o.var_owner, o.signature)
 
 
 def _last_of_each(edge: np.ndarray, direction: np.ndarray) -> np.ndarray | None:

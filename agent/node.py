@@ -16,19 +16,25 @@ With a journal directory (:mod:`agent.journal`) it records every Sense it applie
 graph at the end of each step; a restarted agent reads it, asks for its old id, rebuilds
 its graph exactly and catches up on the steps it missed (the coordinator resends them).
 
-Zenoh callbacks only decode and queue; the main thread does all the work, so a busy
-numpy loop never stalls the network threads. The session is closed on every way out.
+Zenoh callbacks only queue (a bounded queue: the oldest GBP batches go first, a control
+never); the main thread does all the work, so a busy numpy loop never stalls the network
+threads. A peer's batch is used only if it passes the inbox's checks (a belief, on edges the
+peer holds a side of, not a replay: :class:`agent.transport.Inbox`, docs/design/security.md);
+a refused one is logged and counted per peer. The session is closed on every way out.
 Every event goes to this robot's JSON-lines log.
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
+import dataclasses
 import os
 import queue
 import signal
 import socket
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +45,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import zenoh  # noqa: E402
 
 import protocol as P  # noqa: E402
+from agent.credentials import Credentials, CredentialsError  # noqa: E402
+from agent.credentials import load as load_credentials  # noqa: E402
 from agent.envsettings import (  # noqa: E402
     ArgumentParser,
     EnvError,
@@ -47,14 +55,21 @@ from agent.envsettings import (  # noqa: E402
     source,
     version,
 )
-from agent.exchange import encode_outgoing, incoming, outgoing_stacked  # noqa: E402
+from agent.exchange import (  # noqa: E402
+    SenderCheck,
+    encode_outgoing,
+    incoming,
+    outgoing_stacked,
+)
 from agent.gbp.settings import GBPSettings  # noqa: E402
 from agent.journal import Journal, JournalState, RestoreError, restore  # noqa: E402
 from agent.jsonlog import JsonLog  # noqa: E402
+from agent.linkwatch import SETTLE_S, RouterWatch  # noqa: E402
 from agent.robot import Robot  # noqa: E402
 from agent.session import (  # noqa: E402
     ROUTER_TIMEOUT_HELP,
     RouterUnreachableError,
+    Security,
     wait_for_router,
     zenoh_config,
 )
@@ -63,6 +78,7 @@ from agent.transport import (  # noqa: E402
     Inbox,
     LinkView,
     PeerCounts,
+    ReceiveQueue,
 )
 from agent.view import View, open_view  # noqa: E402
 
@@ -82,9 +98,21 @@ class AgentConfig:
     router_timeout_s: float = 30.0
     connect_setting: str = "--connect"  # where ``connect`` came from (for error messages)
     health_file: Path | None = None  # touched by the main loop (a container health check)
+    credentials: Credentials | None = None  # its identity (None: an unauthenticated bench)
+    credentials_file: Path | None = None  # credentials still to come (await_credentials)
+    credentials_wait_s: float = 0.0
+    credentials_setting: tuple[str, str] = ("--credentials", "--want-id")
+    belief_checks: bool = True  # the checks of docs/design/security.md (off: to measure them)
 
     def zenoh_config(self) -> zenoh.Config:
-        return zenoh_config(self.mode, self.connect, self.listen)
+        security = Security(credentials=self.credentials) if self.credentials else None
+        return zenoh_config(self.mode, self.connect, self.listen, security=security)
+
+    @property
+    def join_key(self) -> str:
+        """Its own join key when its credentials name its robot, else the anonymous one."""
+        rid = self.credentials.robot if self.credentials is not None else None
+        return P.join_key(self.run, rid)
 
 
 def peak_rss_mb() -> float:
@@ -127,12 +155,14 @@ class Agent:
     def __init__(self, cfg: AgentConfig, session: zenoh.Session) -> None:
         self.cfg = cfg
         self.session = session
-        self.q: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        self.q = ReceiveQueue(report=self._queue_report)
         self.robot: Robot | None = None
         self.id: int | None = None
         self.log = JsonLog(None, "agent")
         self.links = LinkView()
-        self.inbox = Inbox()
+        self.inbox = Inbox(check=self._sender_check, report=self._inbox_report)
+        self.inbox.CHECKS = cfg.belief_checks
+        self.rejections: dict[str, int] = {}  # check -> batches it refused
         self.counts: dict[int, PeerCounts] = {}
         self.bad_inputs = 0
         self.iters_per_step = 30
@@ -148,6 +178,15 @@ class Agent:
         self.restored_from: int | None = None
         self._beat_at = 0.0
         self.view: View = View()  # the live view of its belief, if the coordinator asks
+        # an Iterate asked again (lost messages, a restarted coordinator): _repeated
+        self._doing: tuple[int, int] | None = None  # the iteration under way
+        self._done: tuple[int, int] | None = None  # the last one reported
+        self._last_report: bytes | None = None  # its report as sent
+        self._sent: dict[tuple[int, int], list[tuple[str, bytes]]] = {}  # the last two's batches
+        self.resent = 0  # Iterates answered again
+        # whether a peer's token vanished or this session's router did (agent.linkwatch)
+        self.link = RouterWatch(session) if session is not None else None
+        self._alive_gen: dict[int, int] = {}  # per peer: its token's changes so far
 
     def beat(self) -> None:
         """Touch the health file (at most every 2 s): proof that the main loop runs."""
@@ -166,13 +205,66 @@ class Agent:
             rid = P.parse(str(sample.key_expr)).robot
         except P.KeyExprError:
             return
-        if sample.kind == zenoh.SampleKind.DELETE:
-            self.dead.add(rid)
-        else:
+        gen = self._alive_gen[rid] = self._alive_gen.get(rid, 0) + 1
+        if sample.kind != zenoh.SampleKind.DELETE:
             self.dead.discard(rid)
+        elif self.link is None or not self.link.via_router:
+            self.dead.add(rid)
+        else:  # judged a moment later: the peer left, or our router went (agent.linkwatch)
+            since = time.monotonic()
+
+            def judge() -> None:
+                if self._alive_gen.get(rid) == gen and not self.link.explains(since):
+                    self.dead.add(rid)
+
+            timer = threading.Timer(SETTLE_S, judge)
+            timer.daemon = True
+            timer.start()
 
     def _enqueue(self, sample: zenoh.Sample) -> None:
-        self.q.put((str(sample.key_expr), sample.payload.to_bytes()))
+        """The Zenoh callback: queue (key, bytes); a payload over the size limit is counted
+        and dropped before it is copied."""
+        key = str(sample.key_expr)
+        payload = sample.payload
+        if len(payload) > P.MAX_MESSAGE_BYTES:
+            self.q.refuse(key, len(payload))
+            return
+        self.q.put(key, payload.to_bytes())
+
+    def _queue_report(self, event: str, fields: dict[str, Any]) -> None:
+        """:class:`ReceiveQueue`'s drops and refusals (from a Zenoh thread, rate-limited)."""
+        self.log.event(event, robot=self.id, **fields)
+
+    def _sender_check(self) -> SenderCheck | None:
+        """What a peer may send on, as this robot's graph has it now (the inbox's check)."""
+        if self.robot is None or self.id is None:
+            return None
+        return SenderCheck(self.robot.graph, self.id)
+
+    def _inbox_report(self, what: str, sender: int, step: int, it: int, why: Any) -> None:
+        """A batch the inbox did not take: counted per sender; a rejection is logged
+        (``batch_rejected``, with the check and the reason), a drop too (``batch_dropped``),
+        a duplicate (a retransmission) only counted."""
+        c = self.counts.get(sender)
+        if c is None:
+            c = self.counts[sender] = PeerCounts()
+        if what == "duplicate":
+            c.duplicates += 1
+            return
+        if what == "dropped":
+            c.dropped += 1
+        else:
+            c.rejected += 1
+            self.rejections[why.check] = self.rejections.get(why.check, 0) + 1
+        self.log.event(
+            "batch_rejected" if what == "rejected" else "batch_dropped",
+            robot=self.id,
+            sender=sender,
+            step=step,
+            iteration=it,
+            check=why.check,
+            reason=why.reason,
+        )
 
     def _decode(self, key: str, data: bytes) -> Any | None:
         try:
@@ -191,7 +283,8 @@ class Agent:
             return None
 
     def join(self) -> P.JoinReply:
-        want = self.cfg.want_id
+        cred = self.cfg.credentials
+        want = cred.robot if cred is not None and cred.robot is not None else self.cfg.want_id
         resume = None
         if self.prior is not None:
             want = self.prior.robot if want is None else want
@@ -200,10 +293,9 @@ class Agent:
             hostname=socket.gethostname(), pid=os.getpid(), want_id=want, resume_step=resume
         )
         deadline = time.monotonic() + self.cfg.join_timeout_s
+        key = self.cfg.join_key
         while time.monotonic() < deadline:
-            for reply in self.session.get(
-                P.join_key(self.cfg.run), payload=P.encode(req), timeout=2.0
-            ):
+            for reply in self.session.get(key, payload=P.encode(req), timeout=2.0):
                 if reply.ok is None:
                     continue
                 try:
@@ -211,12 +303,14 @@ class Agent:
                 except P.ProtocolError as e:
                     self.log.event("bad_input", key="join", reason=str(e))
                     continue
-                if isinstance(msg, P.JoinReply):
+                if not isinstance(msg, P.JoinReply):
+                    continue
+                if cred is None or msg.robot_id == want:
                     return msg
+                why = f"join reply: robot_id {msg.robot_id} is not {want}"
+                self.log.event("bad_input", key=key, reason=why)
             time.sleep(0.2)
-        raise TimeoutError(
-            f"no coordinator answered on {P.join_key(self.cfg.run)} in {self.cfg.join_timeout_s} s"
-        )
+        raise TimeoutError(f"no coordinator answered on {key} in {self.cfg.join_timeout_s} s")
 
     def start(self, rep: P.JoinReply) -> None:
         self.id = rep.robot_id
@@ -333,7 +427,7 @@ class Agent:
         got = self.inbox.take(key, data)
         if got is None:
             return False
-        sender, n_msgs = got
+        sender, n_msgs = got  # n_msgs: 0 if the batch was refused (reported)
         c = self.counts.get(sender)
         if c is None:
             c = self.counts[sender] = PeerCounts()
@@ -347,9 +441,9 @@ class Agent:
                 self.bad_inputs += 1
                 self.log.event("bad_input", key=key, sender=msg.sender, reason="receiver is not me")
                 return
-            self.inbox.add(msg, data, key)  # its key takes the fast path from now on
+            stored = self.inbox.add(msg, data, key)  # its key takes the fast path from now on
             c = self.counts.setdefault(msg.sender, PeerCounts())
-            c.recv_msgs += msg.n_messages
+            c.recv_msgs += stored
             c.recv_bytes += len(data)
         elif isinstance(msg, P.Sense):
             if self.robot is not None and msg.step <= self.robot.t:
@@ -423,10 +517,10 @@ class Agent:
             )
 
     def _wait_for(self, prev: tuple[int, int], expect: list[int]) -> list[int]:
-        """Process the queue until every expected batch of ``prev`` is in; returns the
-        senders still missing at the timeout."""
+        """Process the queue until every expected batch of ``prev`` is in (and passes the
+        inbox's sender check); returns the senders still missing at the timeout."""
         deadline = time.monotonic() + self.cfg.batch_timeout_s
-        missing = set(expect) - self.inbox.senders(*prev) - self.dead
+        missing = self._missing(prev, expect)
         while missing and time.monotonic() < deadline:
             self.beat()
             try:
@@ -434,8 +528,42 @@ class Agent:
                 self._dispatch(key, data)
             except queue.Empty:
                 pass
-            missing = set(expect) - self.inbox.senders(*prev) - self.dead
-        return sorted(missing)
+            missing = self._missing(prev, expect)
+        return sorted(set(expect) - self.inbox.senders(*prev) - self.dead)
+
+    def _missing(self, prev: tuple[int, int], expect: list[int]) -> set[int]:
+        """Expected senders of ``prev`` whose batch is not in: while some have sent nothing,
+        by what arrived; then by what passes the sender check (checked once, all at once)."""
+        want = set(expect) - self.dead
+        missing = want - self.inbox.arrived(*prev)
+        return missing or want - self.inbox.senders(*prev)
+
+    def _repeated(self, t: int, k: int) -> bool:
+        """Whether Iterate (t, k) is one this robot has run, or is running: the coordinator
+        asks again when reports are missing (a control, a report or a batch was lost, with
+        the router; or the coordinator restarted). This robot then sends again the batches
+        of the iteration before, which the peers still waiting may lack, and, if (t, k) is
+        over, its report and the batches of (t, k) (the next iteration's input, which may
+        have been lost too); nothing is iterated twice (the bytes are the same: a peer that
+        has them keeps the first). An Iterate older than that: ignored."""
+        cur = self._doing or self._done
+        if cur is None or (t, k) > cur:
+            return False
+        if (t, k) == cur:
+            prev = (t, k - 1) if k > 0 else (t - 1, self.iters_per_step - 1)
+            batches = list(self._sent.get(prev, []))
+            if self._doing is None:
+                batches += self._sent.get((t, k), [])
+            for key, data in batches:
+                self._put_gbp(key, data)
+            report = self._doing is None and self._last_report is not None
+            if report:
+                self.pub_state.put(self._last_report)
+            self.resent += 1
+            self.log.event(
+                "resend", robot=self.id, step=t, iteration=k, batches=len(batches), report=report
+            )
+        return True
 
     def _iterate(self, msg: P.Iterate) -> None:
         r = self.robot
@@ -443,6 +571,9 @@ class Agent:
         t, k = msg.step, msg.iteration
         if not msg.includes(self.id):
             return  # left out of this iteration (paused, or not yet caught up)
+        if self._repeated(t, k):
+            return  # asked again: its batches and report sent again, not iterated twice
+        self._doing = (t, k)
         t0 = time.perf_counter()
         c0 = time.thread_time()
         deadline = time.monotonic() + self.cfg.batch_timeout_s
@@ -490,6 +621,10 @@ class Agent:
         out = encode_outgoing(outgoing_stacked(r.graph, self.id, t, k), self.id, t, k)
         sent_msgs = sent_bytes = dropped = payload = 0
         per_peer: dict[str, dict[str, int]] = {}
+        put: list[tuple[str, bytes]] = []  # what went on the wire, to send again if asked
+        self._sent[(t, k)] = put
+        for old in sorted(self._sent)[:-2]:
+            del self._sent[old]
         for i, peer in enumerate(out.receivers):  # every neighbour, in id order
             n_msgs = out.messages[i]
             c = self.counts.setdefault(peer, PeerCounts())
@@ -510,6 +645,7 @@ class Agent:
                 per_peer.setdefault(str(peer), {})["delay_ms"] = round(1e3 * delay, 3)
             else:
                 self._put_gbp(key, data)
+            put.append((key, data))
             c.sent_msgs += n_msgs
             c.sent_bytes += len(data)
             sent_msgs += n_msgs
@@ -564,9 +700,11 @@ class Agent:
             dropped_msgs=dr,
             sent_payload_bytes=pl,
         )
-        self.pub_state.put(
-            P.encode(P.StateReport(robot=self.id, step=t, iteration=k, stats=stats, estimates=est))
+        data = P.encode(
+            P.StateReport(robot=self.id, step=t, iteration=k, stats=stats, estimates=est)
         )
+        self.pub_state.put(data)
+        self._last_report, self._done, self._doing = data, (t, k), None
         self.view.report(r, t, k, st, final)
         if st is None:
             return
@@ -582,6 +720,14 @@ class Agent:
             fields["cpu_ms"] = 1e3 * (time.thread_time() - cpu_start)
         self.log.event("iteration", robot=self.id, step=t, iteration=k, **fields)
 
+    def _traffic(self) -> dict[str, dict[str, int]]:
+        """Per peer: its :class:`PeerCounts`, ``dropped`` with the batches the receive queue
+        dropped (peer -1: keys without a robot id)."""
+        out = {p: dict(vars(c)) for p, c in self.counts.items()}
+        for p, n in self.q.drops()[0].items():
+            out.setdefault(p, dict(vars(PeerCounts())))["dropped"] += n
+        return {str(p): c for p, c in sorted(out.items())}
+
     def close(self, reason: str) -> None:
         try:
             if self.delay_line is not None:
@@ -594,11 +740,12 @@ class Agent:
                     "bye",
                     robot=self.id,
                     reason=reason,
-                    bad_inputs=self.bad_inputs,
+                    bad_inputs=self.bad_inputs + sum(self.q.drops()[1].values()),
                     max_rss_mb=rss_mb,
                     private_mb=private_memory_mb(),
                     cpu_s=round(sum(os.times()[:2]), 3),
-                    traffic={str(p): vars(c) for p, c in sorted(self.counts.items())},
+                    traffic=self._traffic(),
+                    rejected=dict(sorted(self.rejections.items())),
                 )
         finally:
             self.log.close()
@@ -638,6 +785,26 @@ def parse_args(argv: list[str] | None) -> AgentConfig:
         type=int,
         default=None,
         help="ask for this robot id [integer] (default: none, any free one)",
+    )
+    p.add_argument(
+        "--credentials",
+        type=Path,
+        default=None,
+        help='its credentials file, mode 600 ({"user": "robot-<id>", "password": ...}; '
+        "its id comes from the user name) (default: none, an unauthenticated bench)",
+    )
+    p.add_argument(
+        "--belief-checks",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="check every received batch's values, edges and order (docs/design/security.md); "
+        "--no-belief-checks only to measure what they cost",
+    )
+    p.add_argument(
+        "--credentials-wait",
+        type=float,
+        default=0.0,
+        help="wait this long for the --credentials file to appear [s] (0: it must exist)",
     )
     p.add_argument(
         "--join-timeout", type=float, default=60.0, help="wait for the coordinator's id [s]"
@@ -684,6 +851,17 @@ def parse_args(argv: list[str] | None) -> AgentConfig:
         P.join_key(a.run)
     except P.KeyExprError as e:
         p.error(f"{source('--run', 'run', a.run, applied)}: {e}")
+    cred = None
+    where = source("--credentials", "credentials", a.credentials, applied)
+    want_where = source("--want-id", "want_id", a.want_id, applied)
+    if not a.credentials_wait >= 0:
+        wait_where = source("--credentials-wait", "credentials_wait", a.credentials_wait, applied)
+        p.error(f"{wait_where}: must be >= 0, got {a.credentials_wait}")
+    if a.credentials is not None and (a.credentials.exists() or a.credentials_wait == 0):
+        try:
+            cred = robot_identity(a.credentials, a.want_id, where, want_where)
+        except ValueError as e:
+            p.error(str(e))
     return AgentConfig(
         run=a.run,
         mode=a.mode,
@@ -697,7 +875,45 @@ def parse_args(argv: list[str] | None) -> AgentConfig:
         router_timeout_s=a.router_timeout,
         connect_setting=connect_setting,
         health_file=a.health_file,
+        credentials=cred,
+        credentials_file=a.credentials if cred is None else None,
+        credentials_wait_s=a.credentials_wait,
+        credentials_setting=(where, want_where),
+        belief_checks=a.belief_checks,
     )
+
+
+def robot_identity(path: Path, want_id: int | None, where: str, want_where: str) -> Credentials:
+    """A robot's credentials from ``path``; ValueError naming the setting if the file is
+    unusable, not a robot's, or another robot's than ``want_id``."""
+    try:
+        cred = load_credentials(path)
+    except CredentialsError as e:
+        raise ValueError(f"{where}: {e}") from None
+    if cred.robot is None:
+        raise ValueError(f"{where}: user {cred.user!r} is not a robot's (robot-<id>)")
+    if want_id is not None and want_id != cred.robot:
+        raise ValueError(f"{want_where}: the credentials are robot {cred.robot}'s")
+    return cred
+
+
+def await_credentials(cfg: AgentConfig) -> AgentConfig:
+    """``cfg`` with the credentials of ``cfg.credentials_file`` once it exists (they are
+    handed to a container after it starts: ``swarm compose-run``); ValueError naming the
+    setting after ``credentials_wait_s`` seconds."""
+    path = cfg.credentials_file
+    if path is None:
+        return cfg
+    deadline = time.monotonic() + cfg.credentials_wait_s
+    while not path.exists():
+        if time.monotonic() > deadline:
+            raise ValueError(
+                f"{cfg.credentials_setting[0]}: no such file after {cfg.credentials_wait_s:g} s"
+            )
+        time.sleep(0.2)
+    time.sleep(0.2)  # the file is written whole by one tar extraction; let it land
+    cred = robot_identity(path, cfg.want_id, *cfg.credentials_setting)
+    return dataclasses.replace(cfg, credentials=cred, credentials_file=None)
 
 
 def _raise_stop(signum: int, _frame: Any) -> None:
@@ -710,8 +926,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _raise_stop)
     signal.signal(signal.SIGINT, _raise_stop)
     try:  # cheap checks first: a bad setting fails at once, before the kernels load
+        cfg = await_credentials(cfg)
         wait_for_router(cfg.connect, cfg.router_timeout_s, cfg.connect_setting)
-    except RouterUnreachableError as e:
+    except (RouterUnreachableError, ValueError) as e:
         print(f"swarm-agent: {e}", file=sys.stderr)
         return 2
     from agent.warmup import main as warm

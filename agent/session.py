@@ -5,6 +5,11 @@ Configured explicitly, never left to Zenoh's defaults (which listen on every int
 scout by UDP multicast): multicast scouting and gossip off, shared memory off (so that a
 kernel impairment on the sockets is never bypassed), only the given endpoints. A client
 connecting to a router waits for it (``timeout_ms = -1``) instead of failing at once.
+
+Authentication and access control (``security``): a client gives its user name and password
+(:mod:`agent.credentials`); a router checks them against its dictionary file and enforces
+the run's access rules (:mod:`protocol.access`). Without them a session neither gives nor
+asks for anything: the trusted bench of ``--insecure``.
 """
 
 from __future__ import annotations
@@ -13,10 +18,25 @@ import json
 import socket
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
+
+from agent.credentials import Credentials
 
 MODES = ("peer", "client", "router")
 ROUTER_TIMEOUT_HELP = "wait for the router's port to accept connections before failing [s]"
+
+
+@dataclass(frozen=True)
+class Security:
+    """What a session proves and enforces: ``credentials`` (its own identity, for a client
+    or a router that connects to another), ``users_file`` (a router's dictionary of
+    accepted identities) and ``access`` (a router's ``access_control`` block)."""
+
+    credentials: Credentials | None = None
+    users_file: Path | None = None
+    access: dict[str, Any] | None = None
 
 
 def config_dict(
@@ -25,8 +45,12 @@ def config_dict(
     listen: Sequence[str] = (),
     *,
     lease_ms: int | None = None,
+    security: Security | None = None,
+    connect_timeout_ms: int = -1,
 ) -> dict[str, Any]:
-    """The session's whole configuration as a plain dict (JSON-serialisable)."""
+    """The session's whole configuration as a plain dict (JSON-serialisable).
+    ``connect_timeout_ms``: how long opening the session waits for ``connect`` (-1: for
+    ever; a router that refuses the credentials looks the same as one that is down)."""
     if mode not in MODES:
         raise ValueError(f"mode: must be peer, client or router, got {mode!r}")
     cfg: dict[str, Any] = {
@@ -35,11 +59,29 @@ def config_dict(
         "transport": {"shared_memory": {"enabled": False}},
     }
     if connect or mode == "router":
-        cfg["connect"] = {"endpoints": list(connect), "timeout_ms": -1, "exit_on_failure": False}
+        cfg["connect"] = {
+            "endpoints": list(connect),
+            "timeout_ms": int(connect_timeout_ms),
+            "exit_on_failure": False,
+        }
     if listen or mode != "client":
         cfg["listen"] = {"endpoints": list(listen)}
     if lease_ms is not None:
         cfg["transport"]["link"] = {"tx": {"lease": int(lease_ms)}}
+    if security is not None:
+        usrpwd: dict[str, str] = {}
+        if security.credentials is not None:
+            usrpwd |= security.credentials.usrpwd()
+        if security.users_file is not None:
+            if mode == "client":
+                raise ValueError("security.users_file: only a router or a peer checks users")
+            usrpwd["dictionary_file"] = str(security.users_file)
+        if usrpwd:
+            cfg["transport"]["auth"] = {"usrpwd": usrpwd}
+        if security.access is not None:
+            if mode == "client":
+                raise ValueError("security.access: only a router or a peer enforces access")
+            cfg["access_control"] = security.access
     return cfg
 
 
@@ -49,12 +91,20 @@ def zenoh_config(
     listen: Sequence[str] = (),
     *,
     lease_ms: int | None = None,
+    security: Security | None = None,
+    connect_timeout_ms: int = -1,
 ):  # -> zenoh.Config (imported here: the router's health check runs without zenoh)
     import zenoh
 
-    return zenoh.Config.from_json5(
-        json.dumps(config_dict(mode, connect, listen, lease_ms=lease_ms))
+    cfg = config_dict(
+        mode,
+        connect,
+        listen,
+        lease_ms=lease_ms,
+        security=security,
+        connect_timeout_ms=connect_timeout_ms,
     )
+    return zenoh.Config.from_json5(json.dumps(cfg))
 
 
 class RouterUnreachableError(RuntimeError):

@@ -2,12 +2,14 @@
 
 Every robot gets its own graph, as in ``swarm-agent``; after each iteration its remote
 messages take the agent's own path (``exchange.outgoing_stacked``,
-``exchange.encode_outgoing``, ``Inbox.take`` (``protocol.gbpwire.scan``; a sender's first
-batch ``protocol.decode`` and ``Inbox.add``), ``Inbox.release`` and ``exchange.incoming``)
-to the peer's graph in the same process, so the times are the CPU cost of each part with
-nothing else running (Zenoh's own work excluded). The world and GBP settings are those of
-``swarm sim`` (all links up, no loss). Prints the median per agent-iteration over the last
-``--window`` steps, in microseconds.
+``exchange.encode_outgoing``, ``Inbox.take`` (``protocol.gbpwire.scan`` and the value
+checks; a sender's first batch ``protocol.decode`` and ``Inbox.add``), ``Inbox.senders``
+and ``Inbox.release`` (with the sender check on the receiver's graph,
+``exchange.SenderCheck``) and ``exchange.incoming``) to the peer's graph in the same
+process, so the times are the CPU cost of each part with nothing else running (Zenoh's own
+work excluded). The world and GBP settings are those of ``swarm sim`` (all links up, no
+loss). Prints the median per agent-iteration over the last ``--window`` steps, in
+microseconds.
 
     python -m bench.agent_iteration --robots 64 --steps 50
 """
@@ -21,7 +23,7 @@ from collections import defaultdict
 import numpy as np
 
 import protocol as P
-from agent.exchange import encode_outgoing, incoming, outgoing_stacked
+from agent.exchange import SenderCheck, encode_outgoing, incoming, outgoing_stacked
 from agent.robot import Robot
 from agent.transport import Inbox
 from coordinator.world.simulated import World
@@ -41,7 +43,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = make_config(a.robots, a.steps, a.seed, a.iters)
     world = World(cfg.world)
     robots = [Robot(i, prior, cfg.gbp) for i, prior in enumerate(world.priors)]
-    inboxes = [Inbox() for _ in robots]
+    inboxes = [Inbox(check=lambda r=r: SenderCheck(r.graph, r.id)) for r in robots]
     keys: dict[tuple[int, int], str] = {}  # (receiver, sender) -> key (Zenoh gives it)
     times: dict[str, list[float]] = defaultdict(list)
     counts: list[int] = []
@@ -56,6 +58,7 @@ def main(argv: list[str] | None = None) -> None:
             wire: list[tuple[int, str, bytes]] = []
             for r in robots:
                 t0 = clock()
+                inboxes[r.id].senders(*prev)  # as the agent waits for them
                 incoming(r.graph, inboxes[r.id].release(prev))
                 t1 = clock()
                 r.iterate(t, k)

@@ -14,7 +14,12 @@ agent.warmup``):
   whatever :func:`scan` accepts, ``decode`` accepts with the same content);
 - :func:`gather`: the rows of batches :func:`scan` accepted, stacked into one
   :class:`Rows` per point shape, of repeated (edge, direction) pairs only the last;
-- :func:`encode_batches`: every batch a robot sends in one iteration, in one call.
+- :func:`encode_batches`: every batch a robot sends in one iteration, in one call;
+- :func:`scan_checked` (:func:`scan` and :func:`check_values` in one pass) and
+  :func:`check_owners`: the receiver's checks of a batch :func:`scan` accepts
+  (docs/design/security.md): its Lambdas bounded (:data:`LAM_MAX`) and positive
+  semi-definite (:data:`PSD_RTOL`), its group elements rigid motions (:data:`ROT_TOL`), its
+  edges ones its sender holds a side of; a refusal names the field and the value.
 
 Not imported by ``protocol/__init__`` (it loads numba). Assumes a little-endian host (the
 wire's byte order); elsewhere :func:`scan` is never sure.
@@ -29,11 +34,26 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from protocol.codec import EXT_NDARRAY, MAX_MESSAGE_BYTES
+from protocol.codec import EXT_NDARRAY, MAX_MESSAGE_BYTES, decode
 from protocol.messages import LAM_SYM_RTOL
 from protocol.version import PROTOCOL_VERSION
 
-__all__ = ["Encoded", "Header", "Rows", "encode_batches", "gather", "scan", "warm"]
+__all__ = [
+    "LAM_MAX",
+    "PSD_RTOL",
+    "ROT_TOL",
+    "Encoded",
+    "Header",
+    "Rejection",
+    "Rows",
+    "check_owners",
+    "check_values",
+    "scan_checked",
+    "encode_batches",
+    "gather",
+    "scan",
+    "warm",
+]
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
 _LITTLE = sys.byteorder == "little"
@@ -262,26 +282,137 @@ def _distinct_pairs(edge, dirn):
     return True
 
 
+# ----------------------------------------------------------------------------- beliefs
+
+
 @_jit
-def _scan(buf, version, rtol):
-    """(ok, sender, receiver, step, iteration, messages): ok if ``buf`` is a valid GBP
-    batch in the codec's layout."""
+def _psd(lam, o, d, tau, work):
+    """Whether ``lam[o:o + d*d]`` (row-major; its lower triangle is read) plus ``tau`` I has
+    a Cholesky factor, i.e. its least eigenvalue is above ``-tau``; ``work`` holds d*d."""
+    for i in range(d):
+        for j in range(i + 1):
+            s = lam[o + i * d + j]
+            if i == j:
+                s += tau
+            for k in range(j):
+                s -= work[i * d + k] * work[j * d + k]
+            if i == j:
+                if not s > 0.0:
+                    return False
+                work[i * d + i] = np.sqrt(s)
+            else:
+                work[i * d + j] = s / work[j * d + j]
+    return True
+
+
+@_jit
+def _rotation_error(pt, o, k, work):
+    """Of the k x k matrix ``pt[o:o + k*k]`` (an SE(k-1) element ``[[R, t], [0, 1]]``):
+    (max |R^T R - I|, max deviation of the last row from ``[0 ... 0 1]``, det R)."""
+    m = k - 1
+    orth = 0.0
+    for i in range(m):
+        for j in range(m):
+            s = 0.0
+            for r in range(m):
+                s += pt[o + r * k + i] * pt[o + r * k + j]
+            if i == j:
+                s -= 1.0
+            if abs(s) > orth:
+                orth = abs(s)
+    last = abs(pt[o + m * k + m] - 1.0)
+    for j in range(m):
+        if abs(pt[o + m * k + j]) > last:
+            last = abs(pt[o + m * k + j])
+    for i in range(m):  # det R by elimination with partial pivoting
+        for j in range(m):
+            work[i * m + j] = pt[o + i * k + j]
+    det = 1.0
+    for c in range(m):
+        p = c
+        for r in range(c + 1, m):
+            if abs(work[r * m + c]) > abs(work[p * m + c]):
+                p = r
+        if work[p * m + c] == 0.0:
+            return orth, last, 0.0
+        if p != c:
+            det = -det
+            for j in range(m):
+                work[c * m + j], work[p * m + j] = work[p * m + j], work[c * m + j]
+        det *= work[c * m + c]
+        for r in range(c + 1, m):
+            f = work[r * m + c] / work[c * m + c]
+            for j in range(c, m):
+                work[r * m + j] -= f * work[c * m + j]
+    return orth, last, det
+
+
+@_jit
+def _rotations(pt, n, k, rot_tol, work):
+    """The first of ``n`` k x k points (flat in ``pt``) that is not a rigid motion: (code,
+    row, value), code 3: max |R^T R - I| over ``rot_tol`` (value: it); 4: the last row off
+    ``[0 ... 0 1]`` by more than ``rot_tol`` (value: by how much); 5: det R <= 0 (value:
+    det R); 0: none."""
+    for i in range(n):
+        orth, last, det = _rotation_error(pt, i * k * k, k, work)
+        if not orth <= rot_tol:
+            return np.int64(3), np.int64(i), orth
+        if not last <= rot_tol:
+            return np.int64(4), np.int64(i), last
+        if not det > 0.0:
+            return np.int64(5), np.int64(i), det
+    return np.int64(0), np.int64(0), 0.0
+
+
+@_jit
+def _lams(lam, n, d, psd_rtol, lam_max, work):
+    """The first of ``n`` d x d Lambdas (flat in ``lam``) that is not a belief's: (code,
+    row, value), code 1: an |entry| over ``lam_max`` (value: the largest); 2: Lambda + tau I
+    not positive definite, tau = ``psd_rtol`` max(1, ||Lambda||_F) (value: tau); 0: none."""
+    dd = d * d
+    for i in range(n):
+        o = i * dd
+        big = 0.0
+        fro = 0.0
+        for j in range(dd):
+            x = abs(lam[o + j])
+            fro += x * x
+            if x > big:
+                big = x
+        if not big <= lam_max:
+            return np.int64(1), np.int64(i), big
+        tau = psd_rtol * max(1.0, np.sqrt(fro))
+        if not _psd(lam, o, d, tau, work):
+            return np.int64(2), np.int64(i), tau
+    return np.int64(0), np.int64(0), 0.0
+
+
+@_jit
+def _scan(buf, version, rtol, limits):
+    """(ok, sender, receiver, step, iteration, messages, (code, block, row, value)): ok if
+    ``buf`` is a valid GBP batch in the codec's layout. With ``limits`` = (psd_rtol,
+    lam_max, rot_tol) (else empty: no value check) the last field is the first message
+    whose values are not a belief's (:func:`_rotations`, :func:`_lams`; code 0: none)."""
     end = buf.shape[0]
     ok, snd, rcv, stp, itr, nb, pos = _header(buf, 0, end, version)
-    bad = (False, np.int64(0), np.int64(0), np.int64(0), np.int64(0), np.int64(0))
+    z = np.int64(0)
+    check = (z, z, z, 0.0)
+    bad = (False, z, z, z, z, z, check)
     if not ok or snd == rcv:
         return bad
+    values = limits.shape[0] == 3
     dims = np.empty(15, np.int64)
     at = np.empty(5, np.int64)
     # a row takes at least 40 bytes (edge, direction, one float each of point, eta, lam)
     edge = np.empty(end // 40 + 1, np.int64)
     dirn = np.empty(end // 40 + 1, np.int64)
     scratch = np.empty(end // 8 + 1)  # aligned copy of one array's values
+    work = np.empty(end // 8 + 1 if values else 1)
     sb = scratch.view(np.uint8)
     eb, db = edge.view(np.uint8), dirn.view(np.uint8)
     rows = np.int64(0)
-    for _ in range(nb):
-        n, d, pw, _sig, pos = _block(buf, pos, end, dims, at)
+    for b in range(nb):
+        n, d, pw, sig, pos = _block(buf, pos, end, dims, at)
         if n < 0:
             return bad
         _copy(eb, 8 * rows, buf, at[0], 8 * n)
@@ -292,16 +423,22 @@ def _scan(buf, version, rtol):
         _copy(sb, 0, buf, at[2], 8 * n * pw)
         if not _finite(scratch, n * pw):
             return bad
+        if values and check[0] == 0 and sig < 0:
+            code, i, v = _rotations(scratch, n, -sig, limits[2], work)
+            check = (code, np.int64(b), i, v)
         _copy(sb, 0, buf, at[3], 8 * n * d)
         if not _finite(scratch, n * d):
             return bad
         _copy(sb, 0, buf, at[4], 8 * n * d * d)
         if not _finite(scratch, n * d * d) or not _symmetric(scratch, n, d, rtol):
             return bad
+        if values and check[0] == 0:
+            code, i, v = _lams(scratch, n, d, limits[0], limits[1], work)
+            check = (code, np.int64(b), i, v)
         rows += n
     if pos != end or not _distinct_pairs(edge[:rows], dirn[:rows]):
         return bad
-    return True, snd, rcv, stp, itr, rows
+    return True, snd, rcv, stp, itr, rows, check
 
 
 class Header(NamedTuple):
@@ -314,18 +451,243 @@ class Header(NamedTuple):
     messages: int
 
 
+def _buffer(data: bytes | bytearray | memoryview) -> np.ndarray | None:
+    if not _LITTLE or len(data) > MAX_MESSAGE_BYTES:
+        return None
+    try:
+        return np.frombuffer(data, np.uint8)
+    except (TypeError, ValueError, BufferError):
+        return None
+
+
 def scan(data: bytes | bytearray | memoryview) -> Header | None:
     """The header of ``data`` if it is a valid GBP batch (every rule of
     :class:`~protocol.messages.GbpBatch`) in the layout :func:`protocol.encode` writes;
     None where not sure (then :func:`protocol.decode` decides). Never raises."""
-    try:
-        if not _LITTLE or len(data) > MAX_MESSAGE_BYTES:
-            return None
-        buf = np.frombuffer(data, np.uint8)
-    except (TypeError, ValueError, BufferError):
+    buf = _buffer(data)
+    if buf is None:
         return None
-    ok, snd, rcv, stp, itr, rows = _scan(buf, PROTOCOL_VERSION, LAM_SYM_RTOL)
+    ok, snd, rcv, stp, itr, rows, _ = _scan(buf, PROTOCOL_VERSION, LAM_SYM_RTOL, _NO_LIMITS)
     return Header(snd, rcv, stp, itr, rows) if ok else None
+
+
+def scan_checked(data: bytes | bytearray | memoryview) -> tuple[Header | None, Rejection | None]:
+    """:func:`scan` and :func:`check_values` in one pass: (header, None) for a valid batch
+    whose values a receiver may use, (header, why) for a valid one it may not, (None,
+    None) where :func:`scan` is not sure."""
+    buf = _buffer(data)
+    if buf is None:
+        return None, None
+    ok, snd, rcv, stp, itr, rows, (code, b, i, v) = _scan(
+        buf, PROTOCOL_VERSION, LAM_SYM_RTOL, _LIMITS
+    )
+    if not ok:
+        return None, None
+    why = None if code == 0 else _value_rejection(data, int(code), int(b), int(i), float(v))
+    return Header(snd, rcv, stp, itr, rows), why
+
+
+# ----------------------------------------------------------------------------- checking
+
+
+@_jit
+def _owners(buf, pos, version, me, skeys, svo, ssig, edge, dirn, dims, at):
+    """The first message of the batch at ``pos`` (one :func:`_scan` accepted) to ``me`` on
+    an edge its sender (the header's) does not hold the sending side of: (code, block, row,
+    edge, direction, owner, sender, position of the next batch); code 0: none. The factor
+    owner is the key's (bits 39-54); a factor-to-variable message (direction 0) must be on
+    a factor of the sender's (code 1, owner: the factor's), a variable-to-factor one on a
+    factor of ``me``'s (code 2). An edge in the sorted keys ``skeys`` of the receiver's
+    graph must be in the space of the block (``ssig``: the point signature, code 3, owner:
+    the edge's signature) and have its variable (owner ``svo``) at the receiving end:
+    ``me``'s for direction 0 (code 4), the sender's for direction 1 (code 5); owner: the
+    variable's. Code -1 (next position -1): not a batch. ``edge``, ``dirn``, ``dims`` and
+    ``at``: scratch."""
+    end = buf.shape[0]
+    z = np.int64(0)
+    ok, snd, _, _, _, nb, pos = _header(buf, pos, end, version)
+    if not ok:
+        return np.int64(-1), z, z, z, z, z, z, np.int64(-1)
+    eb, db = edge.view(np.uint8), dirn.view(np.uint8)
+    m = skeys.shape[0]
+    res = (z, z, z, z, z, z)
+    for b in range(nb):
+        n, _, _, sig, pos = _block(buf, pos, end, dims, at)
+        if n < 0:
+            return np.int64(-1), np.int64(b), z, z, z, z, snd, np.int64(-1)
+        if res[0] != 0:
+            continue  # the first is found: only the layout, to the batch's end
+        _copy(eb, 0, buf, at[0], 8 * n)
+        _copy(db, 0, buf, at[1], 8 * n)
+        for i in range(n):
+            e, dr = edge[i], dirn[i]
+            fo = (e >> 39) & 0xFFFF
+            code, who = z, z
+            if dr == 0 and fo != snd:
+                code, who = np.int64(1), fo
+            elif dr != 0 and fo != me:
+                code, who = np.int64(2), fo
+            else:
+                a = np.searchsorted(skeys, e)
+                if a < m and skeys[a] == e:  # else not an edge of this graph: storing ignores it
+                    if ssig[a] != sig:
+                        code, who = np.int64(3), ssig[a]
+                    elif dr == 0 and svo[a] != me:
+                        code, who = np.int64(4), svo[a]
+                    elif dr != 0 and svo[a] != snd:
+                        code, who = np.int64(5), svo[a]
+            if code != 0:
+                res = (code, np.int64(b), np.int64(i), e, dr, who)
+                break
+    return res[0], res[1], res[2], res[3], res[4], res[5], snd, pos
+
+
+@_jit
+def _owners_all(buf, version, me, skeys, svo, ssig, out):
+    """:func:`_owners` of each of the batches laid end to end in ``buf`` into the rows of
+    ``out`` (one a batch; a row past a layout it cannot read gets code -1); returns how
+    many fail."""
+    end = buf.shape[0]
+    edge = np.empty(end // 40 + 1, np.int64)
+    dirn = np.empty(end // 40 + 1, np.int64)
+    dims = np.empty(15, np.int64)
+    at = np.empty(5, np.int64)
+    pos = np.int64(0)
+    bad = 0
+    for j in range(out.shape[0]):
+        if pos < 0 or pos >= end:
+            out[j, 0] = -1
+            bad += 1
+            continue
+        got = _owners(buf, pos, version, me, skeys, svo, ssig, edge, dirn, dims, at)
+        for c in range(7):
+            out[j, c] = got[c]
+        if got[0] != 0:
+            bad += 1
+        pos = got[7]
+    return bad
+
+
+#: Largest |entry| of a received Lambda. Measured on clean runs (``python -m
+#: bench.belief_stats``, docs/design/security.md): at most 8.1e3 with the default
+#: settings (the regulariser capped at ``lambda_max`` 10), but 7.4e7, 1.9e9 and 3.0e10
+#: after 10, 20 and 40 steps with the paper's uncapped regulariser, which grows without
+#: bound. 1e100 leaves that hundreds of steps of room while a product of two or three
+#: entries (Schur complements, the adjoint transport) stays far from float64's overflow at
+#: 1.8e308: the bound guards the arithmetic, not the plausibility of a belief.
+LAM_MAX = 1e100
+#: A received Lambda must have its least eigenvalue at least ``-PSD_RTOL * max(1,
+#: ||Lambda||_F)`` (positive semi-definite up to rounding). Every message of every clean
+#: run measured is PSD to rounding: the least such ratio seen is -5.8e-16 (range-only
+#: sensing; most messages' least eigenvalue is >= 0), so 1e-9 leaves a margin of 1e6
+#: while an indefinite Lambda (a belief with negative certainty) is refused.
+PSD_RTOL = 1e-9
+#: A received group element ``[[R, t], [0, 1]]`` must have ``max |R^T R - I| <= ROT_TOL``,
+#: its last row ``[0 ... 0 1]`` within ``ROT_TOL`` and ``det R > 0``. The engine's own
+#: SE(3) elements (every variable and edge point of the measured runs) are orthonormal to
+#: 1.4e-14 with exact last rows; 1e-9 leaves a margin of 7e4. (The variables that cross
+#: robots today are markers in R^n, so no clean batch carries a group element at all.)
+ROT_TOL = 1e-9
+
+_DIRECTIONS = ("f2v", "v2f")
+
+
+class Rejection(NamedTuple):
+    """Why a batch is refused: ``check`` names the rule (one word, for counting),
+    ``reason`` the field and the value."""
+
+    check: str
+    reason: str
+
+
+_NOT_A_BATCH = Rejection("layout", "not a GBP batch scan() accepts")
+_NO_LIMITS = np.zeros(0)
+
+
+def check_values(data: bytes | bytearray | memoryview) -> Rejection | None:
+    """None if every message of the batch ``data`` (one :func:`scan` accepts) is a belief
+    the receiver may use: every Lambda's entries at most :data:`LAM_MAX` in magnitude and
+    its least eigenvalue at least ``-PSD_RTOL * max(1, ||Lambda||_F)``; every group-element
+    point ``[[R, t], [0, 1]]`` with ``max |R^T R - I| <= ROT_TOL``, its last row ``[0 ... 0
+    1]`` within ``ROT_TOL`` and ``det R > 0``. Else the first rule broken (per block its
+    points first, then its Lambdas), naming the field (``blocks[b].point[i]``,
+    ``blocks[b].lam[i]``) and the value; ``layout`` if :func:`scan` does not accept it."""
+    head, why = scan_checked(data)
+    return _NOT_A_BATCH if head is None else why
+
+
+_LIMITS = np.array([PSD_RTOL, LAM_MAX, ROT_TOL])  # the kernels' argument
+
+
+def _value_rejection(data, code: int, b: int, i: int, v: float) -> Rejection:  # noqa: ANN001
+    """The reason of a value check's failure (:func:`_rotations`, :func:`_lams`), with the
+    eigenvalues computed again by numpy."""
+    if code == 1:
+        return Rejection(
+            "lam_bound",
+            f"blocks[{b}].lam[{i}]: max |entry| {v:.3g} is over the bound {LAM_MAX:.0e}",
+        )
+    if code == 2:
+        lam = decode(bytes(data)).blocks[b].lam[i]
+        ev = np.linalg.eigvalsh(lam)
+        fro = float(np.linalg.norm(lam))
+        return Rejection(
+            "not_psd",
+            f"blocks[{b}].lam[{i}]: min eigenvalue {ev[0]:.3g} < -{PSD_RTOL:g} * max(1, "
+            f"||lam||_F = {fro:.3g}) (not PSD)",
+        )
+    what = {
+        3: f"rotation not orthonormal: max |R^T R - I| = {v:.3g} > {ROT_TOL:g}",
+        4: f"last row is not [0 ... 0 1]: off by {v:.3g} > {ROT_TOL:g}",
+        5: f"det R = {v:.3g} <= 0: a reflection, not a rotation",
+    }[code]
+    return Rejection(
+        {3: "rotation", 4: "last_row", 5: "reflection"}[code], f"blocks[{b}].point[{i}]: {what}"
+    )
+
+
+def check_owners(
+    data: list[bytes],
+    me: int,
+    keys: np.ndarray,
+    var_owner: np.ndarray,
+    signature: np.ndarray,
+) -> list[Rejection | None]:
+    """For each batch of ``data`` (each one :func:`scan` accepted) to ``me``, in one call:
+    None if its sender (the header's) holds the sending side of every edge it names: a
+    factor-to-variable message on a factor of the sender's (the owner in the edge key,
+    :mod:`agent.gbp.keys`), a variable-to-factor one on a factor of ``me``'s; and where the
+    edge is in the receiver's graph (``keys`` sorted, with the ``var_owner`` and the point
+    ``signature`` of each edge: ``p`` for (p,) points, ``-k`` for (k, k)), in the block's
+    space, into a variable of ``me``'s (f2v) or the sender's (v2f). Else the first edge
+    that is not, named with its owners."""
+    n = len(data)
+    if n == 0:
+        return []
+    if not _LITTLE:
+        return [_NOT_A_BATCH] * n
+    buf = np.frombuffer(data[0] if n == 1 else b"".join(data), np.uint8)
+    out = np.empty((n, 7), np.int64)
+    if not _owners_all(buf, PROTOCOL_VERSION, me, keys, var_owner, signature, out):
+        return [None] * n
+    return [None if row[0] == 0 else _owner_rejection(me, *row) for row in out.tolist()]
+
+
+def _owner_rejection(
+    me: int, code: int, b: int, i: int, e: int, d: int, who: int, sender: int
+) -> Rejection:
+    """The reason of an :func:`_owners` failure."""
+    if code < 0:
+        return _NOT_A_BATCH
+    where = f"blocks[{b}].edge[{i}] = {e} ({_DIRECTIONS[d]})"
+    what = {
+        1: f"its factor is robot {who}'s, not the sender's ({sender})",
+        2: f"its factor is robot {who}'s, not the receiver's ({me})",
+        3: f"the receiver has that edge in the space of points {point_shape(who)}",
+        4: f"its variable is robot {who}'s, not the receiver's ({me})",
+        5: f"its variable is robot {who}'s, not the sender's ({sender})",
+    }[code]
+    return Rejection("edge", f"{where}: {what}")
 
 
 # ----------------------------------------------------------------------------- stacking
@@ -771,3 +1133,5 @@ def warm() -> None:
     h = scan(enc.batch(0))
     assert h is not None and h.messages == 2, h
     assert len(gather([enc.batch(0), enc.batch(1)])) == 1
+    assert check_values(enc.batch(0)) is None
+    assert check_owners([enc.batch(0)], 0, e, e, np.full(2, 3, np.int64))[0] is not None

@@ -3,7 +3,10 @@
 Keys (``<run>`` matches ``[A-Za-z0-9_-]+``; robot ids are non-negative decimal integers
 written without leading zeros)::
 
-    swarm/<run>/ctl/join               queryable: an agent's JoinRequest, the JoinReply
+    swarm/<run>/ctl/join               queryable: an agent's JoinRequest, the JoinReply (the
+                                       coordinator assigns the id; trusted benches only)
+    swarm/<run>/ctl/join/<id>          queryable: the same for the holder of robot <id>'s
+                                       credentials (the router's access control vouches)
     swarm/<run>/ctl/fault              queryable: a FaultRequest, the FaultReply
     swarm/<run>/ctl/<kind>             coordinator to everyone; kind in CTL_KINDS
     swarm/<run>/robot/<id>/sense       coordinator to robot <id>: Sense
@@ -38,11 +41,14 @@ __all__ = [
     "ctl_wildcard",
     "fault_key",
     "gbp_inbox",
+    "gbp_outbox",
     "gbp_key",
     "join_key",
+    "join_wildcard",
     "parse",
     "run_wildcard",
     "sense_key",
+    "sense_wildcard",
     "state_key",
     "state_wildcard",
     "validate_robot_id",
@@ -66,7 +72,8 @@ class ParsedKey:
     """A parsed key expression.
 
     ``robot`` is the robot the key belongs to (the receiver for ``sense`` and ``gbp``, the
-    reporter for ``state``, the token owner for ``alive``); ``sender`` is set for ``gbp``
+    reporter for ``state``, the token owner for ``alive``, the joiner for a robot's own
+    ``join`` key); ``sender`` is set for ``gbp``
     keys only; ``topic`` is the control kind for ``ctl`` keys only.
     """
 
@@ -106,9 +113,18 @@ def run_wildcard(run: str) -> str:
     return f"{_prefix(run)}/**"
 
 
-def join_key(run: str) -> str:
-    """``swarm/<run>/ctl/join``: the coordinator's queryable for joining the run."""
-    return f"{_prefix(run)}/ctl/join"
+def join_key(run: str, rid: int | None = None) -> str:
+    """``swarm/<run>/ctl/join``: the coordinator's queryable for joining the run, where it
+    assigns the id; ``swarm/<run>/ctl/join/<rid>`` for robot ``rid``, whose credentials
+    alone may query it (:mod:`protocol.access`)."""
+    if rid is None:
+        return f"{_prefix(run)}/ctl/join"
+    return f"{_prefix(run)}/ctl/join/{validate_robot_id(rid)}"
+
+
+def join_wildcard(run: str) -> str:
+    """``swarm/<run>/ctl/join/*``: every robot's own join key (the coordinator's queryable)."""
+    return f"{_prefix(run)}/ctl/join/*"
 
 
 def fault_key(run: str) -> str:
@@ -146,6 +162,16 @@ def gbp_inbox(run: str, rid: int) -> str:
     return f"{_prefix(run)}/robot/{validate_robot_id(rid)}/gbp/*"
 
 
+def gbp_outbox(run: str, frm: int) -> str:
+    """``swarm/<run>/robot/*/gbp/<frm>``: every GBP batch robot ``frm`` sends."""
+    return f"{_prefix(run)}/robot/*/gbp/{validate_robot_id(frm, 'sender')}"
+
+
+def sense_wildcard(run: str) -> str:
+    """``swarm/<run>/robot/*/sense``: every robot's sensing (what the coordinator puts)."""
+    return f"{_prefix(run)}/robot/*/sense"
+
+
 def state_key(run: str, rid: int) -> str:
     """``swarm/<run>/robot/<rid>/state``: robot ``rid``'s reports to the coordinator."""
     return f"{_prefix(run)}/robot/{validate_robot_id(rid)}/state"
@@ -175,7 +201,7 @@ def build(
 ) -> str:
     """The concrete key of ``kind`` (what :func:`parse` reads back)."""
     if kind == "join":
-        return join_key(run)
+        return join_key(run, robot)
     if kind == "fault":
         return fault_key(run)
     if kind == "ctl":
@@ -212,6 +238,8 @@ def parse(key: str) -> ParsedKey:
     if _RUN_RE.fullmatch(run) is None:
         raise KeyExprError(f"key {key!r}: invalid run name {run!r} (expected [A-Za-z0-9_-]+)")
     section, rest = parts[2], parts[3:]
+    if section == "ctl" and len(rest) == 2 and rest[0] == "join":
+        return ParsedKey("join", run, robot=_parse_id(rest[1], key, "robot id"))
     if section == "ctl" and len(rest) == 1:
         if rest[0] == "join":
             return ParsedKey("join", run)

@@ -56,6 +56,11 @@ def check_key(msg: BaseModel, key: keys.ParsedKey | str) -> None:
         check_sender(msg, pk.sender if pk.sender is not None else -1)
     if isinstance(msg, JoinReply) and msg.run != pk.run:
         raise fail(f"run {msg.run!r} differs from the key's run {pk.run!r}")
+    if pk.kind == "join" and pk.robot is not None:  # a robot's own join key
+        rid = msg.robot_id if isinstance(msg, JoinReply) else getattr(msg, "want_id", None)
+        if rid != pk.robot:
+            field = "robot_id" if isinstance(msg, JoinReply) else "want_id"
+            raise fail(f"{field} {rid} is not the key's robot")
 
 
 def key_for(run: str, msg: BaseModel) -> str:

@@ -138,6 +138,21 @@ def test_acceptance_run_with_faults(tmp_path: Path) -> None:
     assert (out / "compose.log").stat().st_size > 0
     assert res["compose"]["memory"]["by_service"]["agent"]["containers"] == 8
 
+    # authenticated: each container was handed one robot's credentials, joined as that
+    # robot, and its faults went to it by the placement, not by its declared hostname
+    sec = res["compose"]["security"]
+    assert sec["authentication"] == "usrpwd" and sec["access_control"] is True
+    placement = sec["placement"]
+    assert sorted(placement, key=int) == [str(i) for i in range(8)]
+    assert len(set(placement.values())) == 8
+    assert placement["3"] in kill["how"]["3"] and placement["3"] in restart["how"]["3"]
+    assert all(
+        e["fields"]["want_id"] == e["fields"]["robot"] for e in coord if e["event"] == "join"
+    )
+    import tempfile
+
+    assert list(Path(tempfile.gettempdir()).glob("gbp-swarm-acceptance-*")) == []
+
     # torn down
     assert leftovers(res["compose"]["project"]) == []
 
@@ -145,7 +160,7 @@ def test_acceptance_run_with_faults(tmp_path: Path) -> None:
 @requires_docker
 def test_two_sites_with_connected_routers(tmp_path: Path) -> None:
     out = tmp_path / "twosites"
-    res = compose_run(out, "--sites 2 --robots 4 --steps 5 --iters 5", timeout=600)
+    res = compose_run(out, "--sites 2 --robots 4 --steps 5 --iters 5 --insecure", timeout=600)
     assert len(res["history"]) == 5 and set(res["per_robot_final"]) == {"0", "1", "2", "3"}
     log = (out / "compose.log").read_text()
     assert '"connect": ["tcp/router_a:7447"]' in log  # router_b connects to router_a

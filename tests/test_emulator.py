@@ -154,7 +154,9 @@ def test_killed_agent_is_noticed_and_run_finishes(tmp_path):
 
 def test_malformed_input_is_logged_and_dropped(tmp_path):
     """Garbage on every key an agent or the coordinator listens to: logged, counted, and
-    the run still finishes with the same estimates."""
+    the run still finishes with the same estimates. On a bench without authentication
+    (``secure=False``), so that the garbage reaches every decoder (with it, the router
+    lets no anonymous session in: tests/test_security.py)."""
     cfg = config(n=3, steps=3, iters=5)
     ref = run_gbp(cfg)
     run = "fuzzrun"
@@ -188,7 +190,9 @@ def test_malformed_input_is_logged_and_dropped(tmp_path):
             s.close()
 
     cfg = RunConfig(world=WorldConfig(robots=3, steps=3, seed=3), gbp=cfg.gbp, channel=cfg.channel)
-    res = run_emulator(cfg, tmp_path, run=run, on_started=after_step(tmp_path, 1, attack))
+    res = run_emulator(
+        cfg, tmp_path, run=run, on_started=after_step(tmp_path, 1, attack), secure=False
+    )
     assert res.extra["bad_inputs"] > 0
     bad = 0
     for path in (tmp_path / "logs").glob("agent-*.jsonl"):

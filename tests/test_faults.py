@@ -379,9 +379,10 @@ def test_paused_agent_is_left_out_and_caught_up(tmp_path: Path) -> None:
 
 
 def test_swarm_fault_by_hand(tmp_path: Path) -> None:
-    """`swarm fault` on a running `swarm run`: a partition and a kill/restart by hand, and a
-    refused fault naming what is wrong. (A scheduled 100 ms delay slows the run down so
-    that the commands, each a new process, come in time.)"""
+    """`swarm fault` on a running `swarm run`, with the operator's credentials: a partition
+    and a kill/restart by hand, and a refused fault naming what is wrong; without the
+    credentials the router refuses the session. (A scheduled 100 ms delay slows the run
+    down so that the commands, each a new process, come in time.)"""
     c = cfg(n=4, steps=20, iters=5)
     sched = parse_schedule([{"at": 1, "delay": 100}], 4, 20)
     out: dict[str, list] = {"replies": []}
@@ -392,6 +393,7 @@ def test_swarm_fault_by_hand(tmp_path: Path) -> None:
 
     def driver(procs):
         endpoint = procs[0].args[procs[0].args.index("--connect") + 1]
+        operator = ["--credentials", str(tmp_path / "credentials" / "operator.json")]
 
         def fault(*args: str) -> str:
             """`swarm fault ...` in this process (a new process per command can be slower
@@ -403,7 +405,7 @@ def test_swarm_fault_by_hand(tmp_path: Path) -> None:
 
             buf = io.StringIO()
             with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
-                code = main(["fault", *args, "--run", "handrun", "--connect", endpoint])
+                code = main(["fault", *args, "--run", "handrun", "--connect", endpoint, *operator])
             out["replies"].append((args, code, buf.getvalue()))
             return buf.getvalue()
 
@@ -412,12 +414,17 @@ def test_swarm_fault_by_hand(tmp_path: Path) -> None:
             deadline = time.monotonic() + 120
             while step_now(log) < 1 and time.monotonic() < deadline:
                 time.sleep(0.05)
-            r = swarm("fault", "kill", "9", "--run", "handrun", "--connect", endpoint)
+            r = swarm("fault", "kill", "9", "--run", "handrun", "--connect", endpoint, *operator)
             out["refused"] = [(r.returncode, r.stdout + r.stderr)]
             fault("partition", "0,1|2,3", "--for", "2")
             killed = fault("kill", "3")
             at = int(killed.rsplit("applied at step", 1)[1].split()[0])
             fault("restart", "3", "--at", str(at + 2))
+            r = swarm(
+                "fault", "kill", "1", "--run", "handrun", "--connect", endpoint,
+                "--router-timeout", "3",
+            )  # fmt: skip
+            out["anonymous"] = [(r.returncode, r.stdout + r.stderr)]
 
         threading.Thread(target=go, daemon=True).start()
 
@@ -425,6 +432,8 @@ def test_swarm_fault_by_hand(tmp_path: Path) -> None:
     rep = out["replies"]
     code, text = out["refused"][0]  # the command line, in its own process
     assert code == 2 and "refused: fault.kill: robot 9 does not exist (robots 0..3)" in text
+    code, text = out["anonymous"][0]  # no credentials: the router refuses the session
+    assert code == 2 and "the router refused the session" in text, text
     assert [r[1] for r in rep] == [0, 0, 0] and all("applied at step" in r[2] for r in rep), rep
     kinds = [f["kind"] for f in res["faults"]]
     assert kinds == ["delay", "partition", "kill", "restart"]

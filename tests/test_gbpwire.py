@@ -500,12 +500,32 @@ def key(receiver: int, sender: int) -> str:
     return P.gbp_key("t", receiver, sender)
 
 
+def believable(blk: Blk, rng: np.random.Generator) -> Blk:
+    """``blk`` with values a receiver accepts (``protocol.gbpwire.check_values``): Lambdas
+    positive semi-definite, square points rigid motions."""
+    n, d = blk.eta.shape
+    A = rng.normal(size=(n, d, d))
+    point = blk.point.copy()
+    if point.ndim == 3:
+        k = point.shape[1]
+        q, _ = np.linalg.qr(rng.normal(size=(n, k - 1, k - 1)))
+        q[:, :, 0] *= np.sign(np.linalg.det(q))[:, None]  # det +1
+        point[:] = np.eye(k)
+        point[:, : k - 1, : k - 1] = q
+        point[:, : k - 1, k - 1] = rng.normal(size=(n, k - 1))
+    return Blk(blk.edge, blk.direction, point, blk.eta, A @ np.swapaxes(A, 1, 2))
+
+
 def test_inbox_fast_path_only_after_a_full_check() -> None:
     rng = np.random.default_rng(1)
     pairs = [(i, i % 2) for i in range(20)]
-    a = encode_gbp_batch(3, 4, 1, 0, [make_block(rng, 3, (3,), pairs[:3])])
-    b = encode_gbp_batch(3, 4, 1, 1, [make_block(rng, 2, (3,), pairs[1:3])])
-    from_5 = encode_gbp_batch(5, 4, 1, 1, [make_block(rng, 1, (4, 4), pairs[:1])])
+
+    def block(n: int, shape: tuple[int, ...], p: list) -> Blk:
+        return believable(make_block(rng, n, shape, p), rng)
+
+    a = encode_gbp_batch(3, 4, 1, 0, [block(3, (3,), pairs[:3])])
+    b = encode_gbp_batch(3, 4, 1, 1, [block(2, (3,), pairs[1:3])])
+    from_5 = encode_gbp_batch(5, 4, 1, 1, [block(1, (4, 4), pairs[:1])])
     box = Inbox()
     assert box.take(key(4, 3), a) is None  # a new key: the caller runs the full check
     box.add(P.decode(a), a, key(4, 3))
@@ -521,21 +541,27 @@ def test_inbox_fast_path_only_after_a_full_check() -> None:
     assert box.release((9, 9)) == [] and box.senders(1, 1) == set()
 
 
-def test_inbox_keeps_the_latest_batch_of_a_sender_and_stores_odd_layouts() -> None:
+def test_inbox_takes_the_first_batch_of_a_sender_and_stores_odd_layouts() -> None:
+    """Of two different batches of one sender and iteration the first is taken (the other
+    is reported at release); a valid batch in another layout is stored re-encoded."""
     rng = np.random.default_rng(2)
     pairs = [(i, 0) for i in range(10)]
-    first = encode_gbp_batch(3, 4, 1, 0, [make_block(rng, 3, (3,), pairs[:3])])
-    again = encode_gbp_batch(3, 4, 1, 0, [make_block(rng, 2, (3,), pairs[:2])])
-    odd = _tamper("ok_str8_kind", rng)  # valid, not in our layout
-    box = Inbox()
+    first = encode_gbp_batch(3, 4, 1, 0, [believable(make_block(rng, 3, (3,), pairs[:3]), rng)])
+    again = encode_gbp_batch(3, 4, 1, 0, [believable(make_block(rng, 2, (3,), pairs[:2]), rng)])
+    src = encode_gbp_batch(7, 4, 0, 5, [believable(make_block(rng, 2, (4, 4), pairs[:2]), rng)])
+    odd = b"\x97\xd9\x03gbp" + _pack(_raw(src))[5:]  # str8 kind: valid, not our layout
+    assert W.scan(odd) is None
+    told: list = []
+    box = Inbox(report=lambda *a: told.append(a))
     box.add(P.decode(first), first, key(4, 3))
     box.add(P.decode(odd), odd)
-    assert box.take(key(4, 3), again) == (3, 2)
-    msg = P.decode(odd)
-    want = [*P.decode(again).blocks] + list(msg.blocks)
-    if (msg.step, msg.iteration) < (1, 0):
-        want = list(msg.blocks) + [*P.decode(again).blocks]
-    assert_rows_equal(box.release((2**62, 0)), want)
+    assert box.take(key(4, 3), again) == (3, 2)  # stored: it waits behind the first
+    assert box.take(key(4, 3), again) == (3, 0)  # the same bytes again: a duplicate
+    assert_rows_equal(box.release((2**62, 0)), [*P.decode(src).blocks, *P.decode(first).blocks])
+    assert [(w, s, t, i, why.check) for w, s, t, i, why in told] == [
+        ("duplicate", 3, 1, 0, "duplicate"),
+        ("rejected", 3, 1, 0, "conflict"),
+    ]
 
 
 # ----------------------------------------------------------------------------- agent paths

@@ -29,6 +29,7 @@ LAYERS: list[tuple[str, ...]] = [
         "agent.jsonlog",
         "agent.envsettings",
         "agent.session",
+        "agent.credentials",
         "agent.warmup",
         "agent.view",
     ),

@@ -34,6 +34,7 @@ from coordinator.deploy.compose import (
     run_name_of,
     swarm_env,
 )
+from coordinator.deploy.identities import make_secrets
 from coordinator.runs.result import print_report
 from coordinator.runtime.faults import ACTIONS, KINDS, LAYERS, FaultError
 from coordinator.runtime.faults.values import fraction
@@ -75,6 +76,12 @@ def add(sub: Any) -> None:
         help="(default: compose.yaml, compose.two-sites.yaml with --sites 2)",
     )
     pc.add_argument("--project", default=None, help="compose project name (default: gbp-<run>)")
+    pc.add_argument(
+        "--insecure",
+        action="store_true",
+        help="no credentials and no access control (compose.yaml alone): any container on "
+        "the network may speak for any robot (a trusted bench only; README, Security)",
+    )
     pc.add_argument(
         "--join-timeout", type=float, default=180.0, help="wait for every robot to join [s]"
     )
@@ -124,6 +131,13 @@ def add(sub: Any) -> None:
         help="router endpoint (default: $SWARM_ROUTER, else tcp/127.0.0.1:7447)",
     )
     pf.add_argument(
+        "--credentials",
+        type=Path,
+        default=os.environ.get("SWARM_CREDENTIALS"),
+        help="the operator's credentials file (a run's credentials/operator.json; default: "
+        "$SWARM_CREDENTIALS, else none: a run without authentication)",
+    )
+    pf.add_argument(
         "--router-timeout",
         type=float,
         default=10.0,
@@ -157,6 +171,11 @@ def check_settings(a: argparse.Namespace) -> Settings:
         )
     if not a.join_timeout > 0:
         raise options.ConfigError(f"--join-timeout: invalid value {a.join_timeout!r}")
+    if a.sites == 2 and not a.insecure:
+        raise options.ConfigError(
+            "--sites 2: the two-site files run without authentication as yet; add --insecure "
+            "(a trusted bench) to run them"
+        )
     schedule = options.load_faults(a, cfg)
     out = (a.out or options.default_out("compose")).resolve()
     run = run_name_of(out)
@@ -245,6 +264,11 @@ def cmd_compose_run(a: argparse.Namespace) -> int:
         start_view(a, client, console)
     faults_dir = prepare_out(s.out, a.faults if s.schedule else None)
     swarm = swarm_env(a, s.run, FAULTS_IN_CONTAINER if faults_dir else None)
+    secrets = None if a.insecure else make_secrets(s.run, a.robots)
+    if secrets is not None:
+        console.print(
+            f"credentials: {secrets.folder} (swarm fault: --credentials {secrets.operator})"
+        )
     with interrupts():
         project = Project(
             compose,
@@ -258,6 +282,7 @@ def cmd_compose_run(a: argparse.Namespace) -> int:
             robots=a.robots,
             image=a.image,
             sample_period=a.sample_period,
+            secrets=secrets,
         )
         try:
             console.print(
@@ -336,7 +361,9 @@ def cmd_fault(a: argparse.Namespace) -> int:
     import zenoh
 
     import protocol as P
-    from agent.session import RouterUnreachableError, wait_for_router, zenoh_config
+    from agent.credentials import CredentialsError
+    from agent.credentials import load as load_credentials
+    from agent.session import RouterUnreachableError, Security, wait_for_router, zenoh_config
 
     try:
         spec = fault_spec(a)
@@ -351,9 +378,30 @@ def cmd_fault(a: argparse.Namespace) -> int:
         )
     except RouterUnreachableError as e:
         raise options.ConfigError(str(e)) from None
+    security = None
+    if a.credentials is not None:
+        try:
+            security = Security(credentials=load_credentials(a.credentials))
+        except CredentialsError as e:
+            raise options.ConfigError(f"--credentials: {e}") from None
     zenoh.init_log_from_env_or("error")
     req = P.FaultRequest(spec=spec, requester=f"swarm fault@{socket.gethostname()}")
-    with zenoh.open(zenoh_config("client", tuple(connect), ())) as s:
+    try:
+        session = zenoh.open(
+            zenoh_config(
+                "client",
+                tuple(connect),
+                (),
+                security=security,
+                connect_timeout_ms=int(1e3 * a.router_timeout),
+            )
+        )
+    except zenoh.ZError as e:
+        raise options.ConfigError(
+            f"--connect {','.join(connect)}: the router refused the session (wrong or missing "
+            f"--credentials?): {e}"
+        ) from None
+    with session as s:
         deadline = time.monotonic() + a.timeout
         while time.monotonic() < deadline:
             for reply in s.get(P.fault_key(a.run), payload=P.encode(req), timeout=5.0):

@@ -45,6 +45,12 @@ def add(sub) -> argparse.ArgumentParser:  # noqa: ANN001
         "--faults", type=Path, default=None, help="a YAML fault schedule (default: none)"
     )
     pr.add_argument(
+        "--insecure",
+        action="store_true",
+        help="no credentials and no access control: any process that reaches the run's "
+        "port may speak for any robot (a trusted bench only; README, Security)",
+    )
+    pr.add_argument(
         "--spawn",
         choices=["fork", "exec"],
         default=None,
@@ -91,6 +97,28 @@ def add(sub) -> argparse.ArgumentParser:  # noqa: ANN001
         "--faults", type=Path, default=None, help="a YAML fault schedule (default: none)"
     )
     pc.add_argument(
+        "--credentials",
+        type=Path,
+        default=None,
+        help="its credentials file, mode 600 (the coordinator's of the run; default: none, a "
+        "router without authentication)",
+    )
+    pc.add_argument(
+        "--placement",
+        type=Path,
+        default=None,
+        help="robot ids to containers, as swarm compose-run handed out their credentials: "
+        "container faults go there, never to a joiner's hostname (default: none)",
+    )
+    pc.add_argument(
+        "--resume",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="go on with the run of the journal in the run's folder, if it is this run's "
+        "(same --run and settings) and not complete (a restarted coordinator; the agents "
+        "keep their graphs); else start afresh",
+    )
+    pc.add_argument(
         "--fault-backend",
         choices=["auto", "docker", "none"],
         default="auto",
@@ -113,7 +141,13 @@ def cmd_run(a: argparse.Namespace) -> int:
     with progress_bar(console) as prog:
         progress = named_tasks(prog)
         res = run_emulator(
-            cfg, out, progress=progress, faults=faults, spawn=a.spawn, observer=observer
+            cfg,
+            out,
+            progress=progress,
+            faults=faults,
+            spawn=a.spawn,
+            observer=observer,
+            secure=not a.insecure,
         )
     path = res.write(out)
     print_report(res, console)
@@ -132,7 +166,9 @@ def cmd_coordinator(a: argparse.Namespace) -> int:
     """The coordinator as its own process (compose): a Zenoh client of the router."""
     import zenoh
 
-    from agent.session import RouterUnreachableError, wait_for_router, zenoh_config
+    from agent.credentials import CredentialsError
+    from agent.credentials import load as load_credentials
+    from agent.session import RouterUnreachableError, Security, wait_for_router, zenoh_config
     from coordinator.deploy.dockerfaults import make_backend
     from coordinator.runtime.coordinator import Coordinator
     from coordinator.runtime.faults import FaultInjector
@@ -155,8 +191,15 @@ def cmd_coordinator(a: argparse.Namespace) -> int:
         P.join_key(a.run)
     except P.KeyExprError as e:
         raise ConfigError(f"{source('--run', 'run', a.run, env)}: {e}") from None
+    security = None
+    if a.credentials is not None:
+        try:
+            security = Security(credentials=load_credentials(a.credentials))
+        except CredentialsError as e:
+            where = source("--credentials", "credentials", a.credentials, env)
+            raise ConfigError(f"{where}: {e}") from None
     schedule = load_faults(a, cfg)
-    backend = make_backend(a.fault_backend, {f.kind for f in schedule})
+    backend = make_backend(a.fault_backend, {f.kind for f in schedule}, a.placement)
     injector = FaultInjector(schedule, cfg.world.robots, backend)
     observer = run_observers(a, (a.out or Path("runs")) / a.run)
     try:
@@ -166,7 +209,7 @@ def cmd_coordinator(a: argparse.Namespace) -> int:
     out = (a.out or Path("runs")) / a.run
     out.mkdir(parents=True, exist_ok=True)
     zenoh.init_log_from_env_or("error")
-    session = zenoh.open(zenoh_config(a.zenoh_mode, tuple(a.connect), ()))
+    session = zenoh.open(zenoh_config(a.zenoh_mode, tuple(a.connect), (), security=security))
     coord = Coordinator(
         cfg,
         session,
@@ -176,6 +219,7 @@ def cmd_coordinator(a: argparse.Namespace) -> int:
         report_timeout_s=a.report_timeout,
         faults=injector,
         observer=observer,
+        resume=a.resume,
     )
     try:
         res = coord.execute()

@@ -19,9 +19,19 @@ from pathlib import Path
 from subprocess import CompletedProcess
 from typing import Any
 
+from coordinator.deploy.identities import (
+    PLACEMENT,
+    ComposeSecrets,
+    hand_out,
+    read_placement,
+    write_placement,
+)
+
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_IMAGE = "gbp-swarm:latest"
 COMPOSE_FILES = {1: "compose.yaml", 2: "compose.two-sites.yaml"}
+#: Authentication and access control over compose.yaml (coordinator/deploy/identities.py).
+SECURE_OVERRIDE = ROOT / "compose.secure.yaml"
 #: Where the coordinator's container finds the run's schedule (``GBP_SWARM_FAULTS``, mounted).
 FAULTS_IN_CONTAINER = "/faults/schedule.yaml"
 #: What build-image.sh stamps the image with (of the files git knows: names and content).
@@ -322,9 +332,13 @@ class Project:
     robots: int
     image: str
     sample_period: float
+    secrets: ComposeSecrets | None = None  # None: no authentication (--insecure)
 
     def __post_init__(self) -> None:
-        self.base = [*self.command, "-f", str(self.file), "-p", self.name]
+        files = ["-f", str(self.file)]
+        if self.secrets is not None:
+            files += ["-f", str(SECURE_OVERRIDE)]
+        self.base = [*self.command, *files, "-p", self.name]
         # SWARM_* for the programs, GBP_SWARM_* for compose
         self.env = {k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}
         self.env |= self.swarm | {
@@ -333,6 +347,8 @@ class Project:
             "GBP_SWARM_RUNS": str(self.out.parent),
             "GBP_SWARM_FAULTS": str(self.faults_dir or (ROOT / "faults")),
         }
+        if self.secrets is not None:
+            self.env["GBP_SWARM_SECRETS"] = str(self.secrets.folder)
         self.sampler = MemorySampler(self.client, self.name, period=self.sample_period)
         self.coordinator: Any = None
         self.t0 = time.perf_counter()
@@ -359,6 +375,9 @@ class Project:
     def up(self) -> None:
         """Start every service; sample memory from now on."""
         self.dc("up", "-d", "--no-build", "--remove-orphans", *self.scale())
+        if self.secrets is not None:
+            placement = hand_out(self.client, self.name, self.secrets, self.robots)
+            write_placement(self.out, placement)
         self.up_s = time.perf_counter() - self.t0
         self.sampler.start()
         self.coordinator = _service_container(self.client, self.name, "coordinator")
@@ -409,12 +428,20 @@ class Project:
             "up_s": self.up_s,
             "wall_s": self.wall_s,
             "memory": mem,
+            "security": {
+                "authentication": "usrpwd" if self.secrets is not None else None,
+                "access_control": self.secrets is not None,
+                "placement": read_placement(self.out / PLACEMENT),
+            },
         }
         (self.out / "results.json").write_text(json.dumps(res, indent=1))
         return res
 
     def close(self, keep: bool = False) -> None:
-        """Stop sampling; unless ``keep``, take the project down with its volumes."""
+        """Stop sampling; unless ``keep``, take the project down with its volumes and
+        remove the run's credentials."""
         self.sampler.stop()
         if not keep:
             self.dc("down", "-v", "--remove-orphans", "--timeout", "5", check=False, timeout=300)
+            if self.secrets is not None:
+                self.secrets.remove()

@@ -4,6 +4,7 @@ container is found from the hostname of its JoinRequest (under docker, its conta
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from coordinator.runtime.faults import CONTAINER_ACTIONS, FaultError, NoBackend
@@ -41,7 +42,11 @@ def _netem_script(loss: float, delay_ms: float, jitter_ms: float) -> str:
 class DockerBackend:
     name = "docker"
 
-    def __init__(self, client: Any = None) -> None:
+    def __init__(self, client: Any = None, placement: Path | None = None) -> None:
+        """``placement``: the file of robot ids to containers that ``swarm compose-run``
+        wrote when it handed each container its robot's credentials
+        (:mod:`coordinator.deploy.identities`); with it, a robot's faults go to that
+        container and never to the hostname its JoinRequest declared."""
         import docker
 
         try:
@@ -53,34 +58,49 @@ class DockerBackend:
                 "Docker socket (compose mounts /var/run/docker.sock into the coordinator)"
             ) from None
         self._caps: dict[str, str | None] | None = None
+        self.placement = placement
 
-    def _container(self, ident: tuple[str, int]) -> Any:
+    def _name(self, ident: tuple[str, int], robot: int | None) -> tuple[str, str]:
+        """The container of ``robot`` and where its name came from."""
+        if self.placement is None:
+            return ident[0], "the robot's hostname"
+        from coordinator.deploy.identities import read_placement
+
+        where = read_placement(self.placement) or {}
+        if robot is None or robot not in where:
+            raise FaultError(f"robot {robot}: not in the placement {self.placement}")
+        return where[robot], f"robot {robot}'s container in {self.placement.name}"
+
+    def _container(self, ident: tuple[str, int], robot: int | None = None) -> Any:
         import docker
 
+        name, why = self._name(ident, robot)
         try:
-            return self.client.containers.get(ident[0])
+            return self.client.containers.get(name)
         except docker.errors.NotFound:
-            raise FaultError(f"no container {ident[0]!r} (the robot's hostname)") from None
+            raise FaultError(f"no container {name!r} ({why})") from None
 
-    def _exec(self, ident: tuple[str, int], script: str) -> str:
-        c = self._container(ident)
+    def _exec(self, ident: tuple[str, int], script: str, robot: int | None = None) -> str:
+        c = self._container(ident, robot)
         code, out = c.exec_run(["sh", "-c", script], user="root")
         text = out.decode(errors="replace").strip() if out else ""
         if code != 0:
             raise FaultError(f"container {ident[0]}: `{script}` failed ({code}): {text}")
         return text
 
-    def probe(self, ident: tuple[str, int]) -> dict[str, str | None]:
+    def probe(self, ident: tuple[str, int], robot: int | None = None) -> dict[str, str | None]:
         """Find out, in a robot's container, whether the kernel has netem."""
         if self._caps is None:
             try:
                 self._exec(
-                    ident, "tc qdisc add dev lo root netem delay 0ms && tc qdisc del dev lo root"
+                    ident,
+                    "tc qdisc add dev lo root netem delay 0ms && tc qdisc del dev lo root",
+                    robot,
                 )
                 self._caps = {"loss": "netem", "delay": "netem"}
             except FaultError:
                 try:
-                    self._exec(ident, "iptables -L OUTPUT -n >/dev/null")
+                    self._exec(ident, "iptables -L OUTPUT -n >/dev/null", robot)
                     self._caps = {"loss": "iptables", "delay": None}
                 except FaultError:
                     self._caps = {"loss": None, "delay": None}
@@ -95,48 +115,49 @@ class DockerBackend:
     def set_kernel(
         self, robot: int, ident: tuple[str, int], loss: float, delay_ms: float, jitter_ms: float
     ) -> str:
-        caps = self.probe(ident)
+        caps = self.probe(ident, robot)
         if caps.get("loss") == "netem":
-            self._exec(ident, _netem_script(loss, delay_ms, jitter_ms))
+            c = self._container(ident, robot).name
+            self._exec(ident, _netem_script(loss, delay_ms, jitter_ms), robot)
             return (
-                f"netem in {ident[0]}: loss {100 * loss:.1f} %, "
-                f"delay {delay_ms:g} ms +- {jitter_ms:g} ms"
+                f"netem in {c}: loss {100 * loss:.1f} %, delay {delay_ms:g} ms +- {jitter_ms:g} ms"
             )
         if caps.get("loss") == "iptables":
-            self._exec(ident, _iptables_script(loss))
-            return f"iptables in {ident[0]}: egress drop {100 * loss:.1f} %"
+            c = self._container(ident, robot).name
+            self._exec(ident, _iptables_script(loss), robot)
+            return f"iptables in {c}: egress drop {100 * loss:.1f} %"
         raise FaultError(f"container {ident[0]}: neither netem nor iptables work (NET_ADMIN?)")
 
-    def _thawed(self, ident: tuple[str, int]) -> Any:
+    def _thawed(self, ident: tuple[str, int], robot: int | None = None) -> Any:
         """The robot's container, unpaused if it was paused (its status as it was)."""
-        c = self._container(ident)
+        c = self._container(ident, robot)
         c.reload()
         if c.status == "paused":
             c.unpause()
         return c
 
     def pause(self, robot: int, ident: tuple[str, int]) -> str:
-        c = self._container(ident)
+        c = self._container(ident, robot)
         c.pause()
         return f"docker pause {c.name}"
 
     def unpause(self, robot: int, ident: tuple[str, int]) -> str:
-        return f"docker unpause {self._thawed(ident).name}"
+        return f"docker unpause {self._thawed(ident, robot).name}"
 
     def kill(self, robot: int, ident: tuple[str, int]) -> str:
-        c = self._thawed(ident)
+        c = self._thawed(ident, robot)
         c.kill()
         return f"docker kill {c.name}"
 
     def restart(self, robot: int, ident: tuple[str, int]) -> str:
-        c = self._thawed(ident)
+        c = self._thawed(ident, robot)
         if c.status in ("running", "paused", "restarting"):
             c.stop(timeout=10)
         c.start()
         return f"docker start {c.name}"
 
 
-def make_backend(kind: str, kinds: set[str]) -> Any:
+def make_backend(kind: str, kinds: set[str], placement: Path | None = None) -> Any:
     """The backend for ``--fault-backend`` (auto: docker when container faults are
     scheduled or the socket is there, else none)."""
     import os
@@ -145,7 +166,7 @@ def make_backend(kind: str, kinds: set[str]) -> Any:
         return NoBackend()
     sock = os.path.exists("/var/run/docker.sock") or bool(os.environ.get("DOCKER_HOST"))
     if kind == "docker" or (kind == "auto" and sock):
-        return DockerBackend()
+        return DockerBackend(placement=placement)
     if kinds & set(CONTAINER_ACTIONS):
         raise FaultError(
             f"{sorted(kinds & set(CONTAINER_ACTIONS))[0]}: container faults need the Docker "

@@ -2,18 +2,27 @@
 
 ``results.json`` (a public contract)::
 
-    {"config": {...}, "initial": M, "final": M,
+    {"complete": true, "config": {...}, "initial": M, "final": M,
      "history": [{"step": t, "metrics": M}, ...], "wall_s": 12.3, "traffic": {...}, ...}
     M = {"T_WB": {"ate_m": x, "are_deg": x}, "T_BS": {"ate_m": x, "are_deg": x},
          "t_BM": {"ate_m": x}}
 
 after which come the fields of the kind of run (:attr:`RunResult.extra`: the emulator's
 ``left``, ``faults``, ...; LM's ``lm``; MR.CLAM's ``calibration`` and ``data``).
+
+``complete`` is false in the partial results a coordinator writes after every step of a
+run still under way (``final`` is then the metrics of the last step done, ``history`` the
+steps so far), true once the run is over. Every write goes to a temporary file that is
+renamed over ``results.json``, so a reader (or a kill -9 of the writer) never sees half a
+file.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,10 +47,13 @@ class RunResult:
     extra: dict[str, Any] = field(default_factory=dict)
     #: The final estimates (not in ``results.json``).
     estimates: Estimates | None = None
+    #: False: the partial results of a run still under way.
+    complete: bool = True
 
     def to_json(self) -> dict[str, Any]:
         """The ``results.json`` object."""
         return {
+            "complete": self.complete,
             "config": self.config,
             "initial": self.initial,
             "final": self.final,
@@ -57,11 +69,21 @@ class RunResult:
 
 
 def write_json(path: Path, obj: Any) -> Path:
-    """``obj`` as indented JSON at ``path``, atomically (a reader never sees half a file)."""
+    """``obj`` as indented JSON at ``path``, atomically (a reader never sees half a file,
+    and a writer killed half-way leaves the previous version): written to a temporary file
+    of its own in the same folder, then renamed over ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)
+    text = json.dumps(obj, indent=1)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(fd, 0o644)  # as a plain write would leave it (mkstemp's is 0600)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
     return path
 
 

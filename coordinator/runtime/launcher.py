@@ -11,6 +11,13 @@ With a fault schedule the coordinator can pause (SIGSTOP), kill (SIGKILL) and re
 agents (a new process on the same journal, which rejoins under its old id), see
 :class:`coordinator.runtime.faults.ProcessBackend`; when the schedule kills or restarts robots each
 agent keeps a journal in ``OUT/journal/slot-<i>``.
+
+``router="process"`` runs the router as a child process of its own (``python -m
+coordinator.runtime.router``) and the coordinator as its client, so that the router can be
+killed and restarted under a running swarm; ``coordinator="process"`` also runs the
+coordinator as a child (``swarm coordinator``), restarted with ``--resume`` if it dies of a
+signal (as compose's ``restart: on-failure`` would). Their command lines are built in one
+place, :func:`service_command`.
 """
 
 from __future__ import annotations
@@ -21,13 +28,16 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
-from agent.session import zenoh_config
+from agent import credentials as creds
+from agent.credentials import RunCredentials
+from agent.session import Security, zenoh_config
 from coordinator.runs.config import RunConfig
 from coordinator.runs.observe import Observer
 from coordinator.runs.result import RunResult
@@ -35,6 +45,7 @@ from coordinator.runtime.coordinator import Coordinator
 from coordinator.world.channel import ChannelConfig
 from coordinator.world.mrclam import MrclamConfig, MrclamScenario, load
 from coordinator.world.simulated import WorldConfig
+from protocol.access import access_control
 
 
 def free_port() -> int:
@@ -44,7 +55,12 @@ def free_port() -> int:
 
 
 def agent_command(
-    run: str, endpoint: str, log_dir: Path, journal_dir: Path | None = None
+    run: str,
+    endpoint: str,
+    log_dir: Path,
+    journal_dir: Path | None = None,
+    credentials: Path | None = None,
+    belief_checks: bool = True,
 ) -> list[str]:
     cmd = [
         sys.executable,
@@ -61,6 +77,10 @@ def agent_command(
     ]
     if journal_dir is not None:
         cmd += ["--journal-dir", str(journal_dir)]
+    if credentials is not None:
+        cmd += ["--credentials", str(credentials)]
+    if not belief_checks:
+        cmd += ["--no-belief-checks"]
     return cmd
 
 
@@ -95,8 +115,11 @@ def spawn_agent(
     log_dir: Path,
     journal_root: Path | None = None,
     spawn: str = "exec",
+    credentials: RunCredentials | None = None,
+    belief_checks: bool = True,
 ) -> Any:
-    """Agent process slot ``i`` (its stderr appends to ``agent-proc-<i>.stderr``).
+    """Agent process slot ``i`` (its stderr appends to ``agent-proc-<i>.stderr``), with
+    robot i's credentials if the run has them.
     ``spawn``: ``exec`` runs the ``swarm-agent`` command (a :class:`subprocess.Popen`),
     ``fork`` forks it from the warmed fork server (:class:`agent.forkserver.ForkedAgent`,
     the same arguments and environment)."""
@@ -104,7 +127,8 @@ def spawn_agent(
     env = agent_env()
     log_dir.mkdir(parents=True, exist_ok=True)
     journal = journal_root / f"slot-{i:03d}" if journal_root is not None else None
-    cmd = agent_command(run, endpoint, log_dir, journal)
+    cred = credentials.robot(i) if credentials is not None else None
+    cmd = agent_command(run, endpoint, log_dir, journal, cred, belief_checks)
     stderr_path = log_dir / f"agent-proc-{i:03d}.stderr"
     if spawn == "fork":
         from agent.forkserver import ForkedAgent
@@ -133,6 +157,122 @@ def stop_all(procs: list[Any], grace_s: float = 5.0) -> None:
             p.wait()
 
 
+SERVICES = ("router", "coordinator")
+
+
+def service_command(
+    kind: str,
+    endpoint: str,
+    args: Sequence[str] = (),
+    credentials: RunCredentials | None = None,
+) -> list[str]:
+    """The command line of a swarm service as a child process: ``router`` (the swarm's
+    Zenoh router listening on ``endpoint``) or ``coordinator`` (``swarm coordinator``, a
+    client of the router at ``endpoint``), followed by ``args``. The one place these
+    command lines are built; with the run's ``credentials`` the router admits only them and
+    enforces the run's rules, and the coordinator proves it is the coordinator."""
+    if kind == "router":
+        sec = []
+        if credentials is not None:
+            sec = ["--users", str(credentials.users_file), "--access", str(credentials.access_file)]
+        return [
+            sys.executable, "-m", "coordinator.runtime.router", "--listen", endpoint, *sec, *args,
+        ]  # fmt: skip
+    if kind == "coordinator":
+        sec = ["--credentials", str(credentials.coordinator)] if credentials is not None else []
+        return [
+            sys.executable, "-m", "coordinator.cli", "coordinator", "--connect", endpoint, *sec,
+            *args,
+        ]  # fmt: skip
+    raise ValueError(f"service: must be one of {', '.join(SERVICES)}, got {kind!r}")
+
+
+class ServiceProcess:
+    """A router or coordinator child process (:func:`service_command`), which can be killed
+    (SIGKILL, as a crash) and started again with the same command line (and ``extra``
+    arguments); its stdout and stderr append to ``log_path``."""
+
+    def __init__(
+        self,
+        kind: str,
+        endpoint: str,
+        args: Sequence[str],
+        log_path: Path,
+        env: dict[str, str] | None = None,
+        credentials: RunCredentials | None = None,
+    ) -> None:
+        self.kind, self.endpoint = kind, endpoint
+        self.cmd = service_command(kind, endpoint, args, credentials)
+        self.log_path = log_path
+        self.env = env if env is not None else agent_env()
+        self.proc: subprocess.Popen | None = None
+        self.starts = 0
+
+    def start(self, extra: Sequence[str] = ()) -> ServiceProcess:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen(
+                [*self.cmd, *extra],
+                env=self.env,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        self.starts += 1
+        return self
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc is not None else None
+
+    def poll(self) -> int | None:
+        return self.proc.poll() if self.proc is not None else None
+
+    def wait(self, timeout: float | None = None) -> int:
+        assert self.proc is not None
+        return self.proc.wait(timeout=timeout)
+
+    def wait_ready(self, timeout_s: float = 30.0) -> None:
+        """Until the router's port accepts TCP connections (RuntimeError if the process
+        exits or the time runs out)."""
+        from agent.session import tcp_address
+
+        host, port = tcp_address(self.endpoint)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self.poll() is not None:
+                raise RuntimeError(f"{self.kind} exited with {self.poll()} (see {self.log_path})")
+            try:
+                with socket.create_connection((host, port), timeout=0.5):
+                    return
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(
+                        f"{self.kind}: {self.endpoint} not up in {timeout_s} s"
+                    ) from None
+                time.sleep(0.05)
+
+    def kill(self) -> None:
+        """SIGKILL, as a crash (and reap it)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait()
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        if self.proc is not None:
+            stop_all([self.proc], grace_s)
+
+
+@dataclass
+class Services:
+    """The child services of a :func:`run_emulator` run (None: not a process of its own)."""
+
+    endpoint: str
+    router: ServiceProcess | None = None
+    coordinator: ServiceProcess | None = None
+
+
 def agent_peak_memory(log_dir: Path) -> dict[str, float]:
     """Median and largest peak resident memory of the agents (``VmHWM``), and the median of
     the memory each held alone at its end (``private_median``), from their bye events."""
@@ -156,6 +296,43 @@ def agent_peak_memory(log_dir: Path) -> dict[str, float]:
     return out
 
 
+def security_record(run_creds: RunCredentials | None) -> dict[str, Any]:
+    """What ``results.json`` says of a run's authentication and access control."""
+    return {
+        "authentication": "usrpwd" if run_creds is not None else None,
+        "access_control": run_creds is not None,
+        "credentials": str(run_creds.folder) if run_creds is not None else None,
+    }
+
+
+def agent_refusals(log_dir: Path) -> dict[str, Any]:
+    """What the agents refused, from their bye events: batches rejected by each check, exact
+    repeats (``duplicates``) and batches the bounded queues dropped, summed over the agents,
+    and the rejections per receiving robot."""
+    from agent.jsonlog import read
+
+    by_check: dict[str, int] = {}
+    per_robot: dict[str, int] = {}
+    dup = dropped = 0
+    for path in sorted(log_dir.glob("agent-*.jsonl")):
+        for rec in read(path):
+            if rec["event"] != "bye":
+                continue
+            f = rec["fields"]
+            for check, k in (f.get("rejected") or {}).items():
+                by_check[check] = by_check.get(check, 0) + int(k)
+                per_robot[str(f.get("robot"))] = per_robot.get(str(f.get("robot")), 0) + int(k)
+            for c in (f.get("traffic") or {}).values():
+                dup += int(c.get("duplicates", 0))
+                dropped += int(c.get("dropped", 0))
+    return {
+        "rejected": dict(sorted(by_check.items())),
+        "rejected_by_receiver": per_robot,
+        "duplicates": dup,
+        "dropped": dropped,
+    }
+
+
 def run_emulator(
     cfg: RunConfig,
     out_dir: Path,
@@ -167,8 +344,29 @@ def run_emulator(
     journal: bool | None = None,
     spawn: str | None = None,
     observer: Observer | None = None,
+    secure: bool = True,
+    belief_checks: bool = True,
+    router: str = "embedded",
+    coordinator: str = "inproc",
+    on_services: Callable[[Services], None] | None = None,
 ) -> RunResult:
     """Run coordinator + N agent processes; returns the results (schema of ``swarm sim``).
+
+    ``router``: ``embedded`` (this process's session is the router) or ``process`` (a
+    child process of its own, :class:`ServiceProcess`; this process is its client).
+    ``coordinator``: ``inproc`` (this process) or ``process`` (``swarm coordinator`` as a
+    child, which needs ``router="process"``; restarted with ``--resume`` when a signal kills
+    it; its files are in ``out_dir/<run>``, its results and estimates copied to
+    ``out_dir``; no faults, no observer). ``on_services(services)`` is called once the
+    services and the agents are started. A router or coordinator of its own takes no
+    credentials yet: those two need ``secure=False``.
+
+    ``belief_checks``: the agents check what they receive (the default; False only to
+    measure what that costs, ``swarm-agent --no-belief-checks``).
+    ``secure`` (the default): fresh credentials for every identity in
+    ``out_dir/credentials`` (:mod:`agent.credentials`), and the router, which is this
+    process's session, admits only them and enforces the run's access rules
+    (:mod:`protocol.access`); False: neither (a trusted bench, ``--insecure``).
 
     ``scenario``: what the coordinator plays (default: the simulated world of
     ``cfg.world``), see :class:`coordinator.runtime.coordinator.Coordinator`. ``faults``: a
@@ -182,20 +380,50 @@ def run_emulator(
     from coordinator.runtime.faults import FaultInjector, ProcessBackend
 
     spawn = spawn_method(spawn)
+    if router not in ("embedded", "process") or coordinator not in ("inproc", "process"):
+        raise ValueError(f"router {router!r} or coordinator {coordinator!r}: not a choice")
+    if router == "embedded" and coordinator == "process":
+        raise ValueError("coordinator='process' needs router='process'")
     out_dir.mkdir(parents=True, exist_ok=True)
     run = run or f"r{os.getpid()}"
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     zenoh.init_log_from_env_or("error")
-    session = zenoh.open(zenoh_config("router", (), (endpoint,)))
+    if coordinator == "process":
+        if faults or observer is not None or scenario is not None:
+            raise ValueError("coordinator='process': no faults, observer or scenario")
+        return _run_split(
+            cfg, out_dir, run, endpoint, on_started, on_services, journal, spawn, secure=secure
+        )
+    n = scenario.n if scenario is not None else cfg.world.robots
+    run_creds = creds.make(out_dir / "credentials", n, run=run) if secure else None
+    services = Services(endpoint)
+    if router == "process":
+        services.router = ServiceProcess(
+            "router", endpoint, (), out_dir / "logs" / "router.log", credentials=run_creds
+        )
+        services.router.start().wait_ready()
+    if services.router is not None:
+        own = Security(credentials=creds.load(run_creds.coordinator)) if run_creds else None
+        session = zenoh.open(zenoh_config("client", (endpoint,), (), security=own))
+    else:
+        security = (
+            Security(users_file=run_creds.users_file, access=access_control(run, n))
+            if run_creds is not None
+            else None
+        )
+        session = zenoh.open(zenoh_config("router", (), (endpoint,), security=security))
     procs: list[Any] = []
     if journal is None:
         journal = any(f.kind in ("kill", "restart") for f in faults or [])
     journal_root = out_dir / "journal" if journal else None
-    n = scenario.n if scenario is not None else cfg.world.robots
-    backend = ProcessBackend(
-        procs, lambda i: spawn_agent(i, run, endpoint, out_dir / "logs", journal_root, spawn)
-    )
+
+    def start(i: int) -> Any:
+        return spawn_agent(
+            i, run, endpoint, out_dir / "logs", journal_root, spawn, run_creds, belief_checks
+        )
+
+    backend = ProcessBackend(procs, start)
     injector = FaultInjector(list(faults or []), n, backend)
     coord = Coordinator(
         cfg,
@@ -208,13 +436,12 @@ def run_emulator(
         observer=observer,
     )
     try:
-        procs.extend(
-            spawn_agent(i, run, endpoint, out_dir / "logs", journal_root, spawn)
-            for i in range(coord.n)
-        )
+        procs.extend(start(i) for i in range(coord.n))
         coord.pids = {i: p.pid for i, p in enumerate(procs)}
         if on_started is not None:
             on_started(procs)
+        if on_services is not None:
+            on_services(services)
         res = coord.execute()
         codes: list[int | None] = []
         stop_deadline = time.monotonic() + 10.0
@@ -224,12 +451,125 @@ def run_emulator(
             except subprocess.TimeoutExpired:
                 codes.append(None)
         res.extra["agent_exit_codes"] = codes
+        res.extra["security"] = security_record(run_creds)
         res.extra["agent_max_rss_mb"] = agent_peak_memory(out_dir / "logs")
+        res.extra["refused"] = agent_refusals(out_dir / "logs")
         return res
     finally:
         stop_all(procs)
         coord.close()
         session.close()
+        if services.router is not None:
+            services.router.stop()
+
+
+def _config_file(cfg: RunConfig, path: Path) -> Path:
+    """``cfg`` as a scenario file of ``swarm coordinator`` (a run's ``config``, which its
+    ``--config`` reads; a setting its options cannot give makes it fail at start). ValueError
+    for what the file cannot say: seeds other than the one ``--seed`` sets everywhere."""
+    from coordinator.runs.result import write_json
+
+    if not cfg.world.seed == cfg.gbp.seed == cfg.channel.seed:
+        raise ValueError(f"swarm coordinator has one seed: world, gbp and channel differ ({cfg})")
+    return write_json(path, {"config": cfg.to_dict()})
+
+
+def _run_split(
+    cfg: RunConfig,
+    out_dir: Path,
+    run: str,
+    endpoint: str,
+    on_started: Callable[[list[Any]], None] | None,
+    on_services: Callable[[Services], None] | None,
+    journal: bool | None,
+    spawn: str,
+    max_restarts: int = 3,
+    secure: bool = True,
+) -> RunResult:
+    """:func:`run_emulator` with the router and the coordinator as child processes; the
+    coordinator is restarted with ``--resume`` when a signal kills it."""
+    import json
+    import shutil
+
+    import numpy as np
+
+    from coordinator.world.scenario import Estimates
+
+    logs = out_dir / "logs"
+    n = cfg.world.robots
+    run_creds = creds.make(out_dir / "credentials", n, run=run) if secure else None
+    services = Services(endpoint)
+    services.router = ServiceProcess(
+        "router", endpoint, (), logs / "router.log", credentials=run_creds
+    )
+    config = _config_file(cfg, out_dir / "run-config.json")
+    args = [
+        "--run", run, "--out", str(out_dir), "--config", str(config), "--fault-backend", "none",
+        "--join-timeout", "120", "--report-timeout", "120",
+    ]  # fmt: skip
+    services.coordinator = ServiceProcess(
+        "coordinator", endpoint, args, logs / "coordinator.log", credentials=run_creds
+    )
+    journal_root = out_dir / "journal" if journal else None
+    procs: list[Any] = []
+    try:
+        services.router.start().wait_ready()
+        services.coordinator.start()
+        procs.extend(
+            spawn_agent(i, run, endpoint, logs, journal_root, spawn, run_creds) for i in range(n)
+        )
+        if on_started is not None:
+            on_started(procs)
+        if on_services is not None:
+            on_services(services)
+        while True:
+            code = services.coordinator.wait()
+            if code == 0:
+                break
+            if code < 0 and services.coordinator.starts <= max_restarts:
+                time.sleep(1.0)  # compose's restart policy waits too
+                services.coordinator.start(["--resume"])
+                continue
+            raise RuntimeError(f"swarm coordinator exited with {code} (see {logs})")
+        coord_out = out_dir / run
+        for name in ("results.json", "estimates.npz"):
+            shutil.copyfile(coord_out / name, out_dir / name)
+        doc = json.loads((coord_out / "results.json").read_text())
+        want = json.loads(json.dumps(cfg.to_dict() | {"backend": "zenoh"}))
+        if doc["config"] != want:
+            raise RuntimeError(f"swarm coordinator ran {doc['config']}, not {want}")
+        keys = ("complete", "config", "initial", "final", "history", "wall_s", "traffic")
+        with np.load(coord_out / "estimates.npz") as z:
+            n = cfg.world.robots
+            have = all(f"T_WB_{r}" in z.files for r in range(n))
+            est = (
+                Estimates(
+                    *(np.stack([z[f"{k}_{r}"] for r in range(n)]) for k in ("T_WB", "T_BS", "t_BM"))
+                )
+                if have
+                else None
+            )
+        res = RunResult(
+            config=doc["config"], initial=doc["initial"], final=doc["final"],
+            history=doc["history"], wall_s=doc["wall_s"], traffic=doc["traffic"],
+            extra={k: v for k, v in doc.items() if k not in keys}, estimates=est,
+            complete=doc["complete"],
+        )  # fmt: skip
+        codes: list[int | None] = []
+        stop_deadline = time.monotonic() + 10.0
+        for p in procs:
+            try:
+                codes.append(p.wait(timeout=max(0.01, stop_deadline - time.monotonic())))
+            except subprocess.TimeoutExpired:
+                codes.append(None)
+        res.extra["agent_exit_codes"] = codes
+        res.extra["coordinator_starts"] = services.coordinator.starts
+        res.extra["security"] = security_record(run_creds)
+        return res
+    finally:
+        stop_all(procs)
+        services.coordinator.stop()
+        services.router.stop()
 
 
 def run_mrclam(

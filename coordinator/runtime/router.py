@@ -1,11 +1,17 @@
 """The swarm's Zenoh router, as its own process (compose's `router` service).
 
     python -m coordinator.runtime.router --listen tcp/0.0.0.0:7447 [--connect tcp/other:7447 ...]
+        [--users USERS.txt --access ACCESS.json [--credentials ROUTER.json]]
     python -m coordinator.runtime.router --health [--endpoint tcp/127.0.0.1:7447]
 
 The configuration is the swarm's one session configuration (:mod:`agent.session`) in router
 mode with the listen and connect endpoints given here; other routers given with --connect
 are retried in the background until they answer.
+
+With ``--users`` the router admits only the identities of that dictionary (Zenoh's
+``user:password`` lines, :mod:`agent.credentials`); with ``--access`` it enforces that
+``access_control`` block (:func:`protocol.access.access_control`, written by the launcher);
+``--credentials`` is its own identity towards the routers it connects to.
 
 Logs are JSON lines on stdout in the swarm's one log schema (:mod:`agent.jsonlog`, source
 ``router``): ``router_up`` with the endpoints and the router's id, ``transport_opened`` /
@@ -19,16 +25,20 @@ not (exit 1): cheap enough for a container health check every second.
 
 from __future__ import annotations
 
+import json
 import signal
 import socket
 import sys
 import threading
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
+from agent.credentials import CredentialsError
+from agent.credentials import load as load_credentials
 from agent.envsettings import ArgumentParser, version
 from agent.jsonlog import JsonLog
-from agent.session import tcp_address, zenoh_config
+from agent.session import Security, tcp_address, zenoh_config
 
 DEFAULT_ENDPOINT = "tcp/0.0.0.0:7447"
 DEFAULT_HEALTH_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -54,7 +64,40 @@ def health(endpoint: str, timeout: float = 1.0) -> int:
         return 1
 
 
-def run(listen: Sequence[str], connect: Sequence[str], lease_ms: int | None = None) -> int:
+def security_from_files(
+    users: Path | None, access: Path | None, credentials: Path | None
+) -> Security | None:
+    """The router's :class:`agent.session.Security` from its files (None: none given);
+    ValueError naming the option and the file if one cannot be used."""
+    if users is None and access is None and credentials is None:
+        return None
+    if access is not None and users is None:
+        raise ValueError(f"--access {access}: needs --users (rules name authenticated users)")
+    acl = None
+    if access is not None:
+        try:
+            acl = json.loads(access.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"--access {access}: {e}") from None
+        if not isinstance(acl, dict) or not isinstance(acl.get("rules"), list):
+            raise ValueError(f"--access {access}: not an access_control block (no rules list)")
+    if users is not None and not users.is_file():
+        raise ValueError(f"--users {users}: no such file")
+    cred = None
+    if credentials is not None:
+        try:
+            cred = load_credentials(credentials)
+        except CredentialsError as e:
+            raise ValueError(f"--credentials: {e}") from None
+    return Security(credentials=cred, users_file=users, access=acl)
+
+
+def run(
+    listen: Sequence[str],
+    connect: Sequence[str],
+    lease_ms: int | None = None,
+    security: Security | None = None,
+) -> int:
     import zenoh
 
     zenoh.init_log_from_env_or("warn")
@@ -68,7 +111,7 @@ def run(listen: Sequence[str], connect: Sequence[str], lease_ms: int | None = No
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     session = None
     try:
-        conf = zenoh_config("router", connect, listen, lease_ms=lease_ms)
+        conf = zenoh_config("router", connect, listen, lease_ms=lease_ms, security=security)
         session = zenoh.open(conf)
 
         def on_transport(event: Any) -> None:  # runs on a zenoh thread
@@ -91,6 +134,8 @@ def run(listen: Sequence[str], connect: Sequence[str], lease_ms: int | None = No
             listen=list(listen),
             connect=list(connect),
             lease_ms=lease_ms,
+            authentication=security is not None and security.users_file is not None,
+            access_control=security is not None and security.access is not None,
         )
         while not stop.wait(1.0):
             pass
@@ -135,6 +180,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         "zenoh's 10000)",
     )
     p.add_argument(
+        "--users",
+        type=Path,
+        default=None,
+        help="admit only these identities: a user:password dictionary, mode 600 (default: anyone)",
+    )
+    p.add_argument(
+        "--access",
+        type=Path,
+        default=None,
+        help="enforce this access_control block, a JSON file; needs --users (default: none)",
+    )
+    p.add_argument(
+        "--credentials",
+        type=Path,
+        default=None,
+        help="its own identity towards the routers of --connect (default: none)",
+    )
+    p.add_argument(
         "--health",
         action="store_true",
         help="only check that the endpoint accepts TCP connections; exit 0 or 1",
@@ -150,7 +213,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.health:
         endpoint = args.endpoint or (args.listen[0] if args.listen else DEFAULT_HEALTH_ENDPOINT)
         return health(endpoint, args.timeout)
-    return run(listen, args.connect, args.lease_ms)
+    try:
+        security = security_from_files(args.users, args.access, args.credentials)
+    except ValueError as e:
+        p.error(str(e))
+    return run(listen, args.connect, args.lease_ms, security)
 
 
 if __name__ == "__main__":

@@ -165,11 +165,12 @@ class FaultInjector:
 
     def _probe(self, t: int, hooks: Hooks) -> None:
         """What the kernel can do, asked in a robot's container (once one has joined)."""
-        ident = next((i for r in range(self.n) if (i := hooks.ident(r)) is not None), None)
-        if ident is None:
+        robot = next((r for r in range(self.n) if hooks.ident(r) is not None), None)
+        if robot is None:
             return
+        ident = hooks.ident(robot)
         try:
-            self.caps = self.backend.probe(ident)  # type: ignore[attr-defined]
+            self.caps = self.backend.probe(ident, robot)  # type: ignore[attr-defined]
         except Exception as e:  # noqa: BLE001
             hooks.event("fault_error", step=t, error=f"probing the kernel: {e}")
         self._probed = True

@@ -1,0 +1,143 @@
+"""Credentials for a compose run, and which container is which robot.
+
+``swarm compose-run`` makes a run's credentials (:mod:`agent.credentials`) in a private
+folder outside every folder a container mounts, and splits it by who needs what::
+
+    <secrets>/router/        users.txt, access.json   mounted read-only into the router
+    <secrets>/coordinator/   coordinator.json         mounted read-only into the coordinator
+    <secrets>/operator.json                           for ``swarm fault`` on this host
+    <secrets>/robots/        robot-<i>.json           never mounted: handed to one container each
+
+After ``up`` it copies robot i's file into the i-th agent container (by compose's container
+number) with the Docker API (``put_archive``, a tar of one folder mode 700 and one file mode
+600), where the agent waits for it (``--credentials-wait``), and writes the placement
+``{robot id: container name}`` into the run's folder. The coordinator's fault backend takes
+containers from that placement, never from what a joiner declares. The folder is removed
+when the run ends.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import tarfile
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from agent import credentials as creds
+
+#: Where an agent container finds its credentials (compose.secure.yaml's SWARM_CREDENTIALS).
+IN_CONTAINER = Path("/tmp/gbp-credentials/robot.json")
+PLACEMENT = "placement.json"
+
+
+@dataclass(frozen=True)
+class ComposeSecrets:
+    folder: Path
+
+    @property
+    def router(self) -> Path:
+        return self.folder / "router"
+
+    @property
+    def coordinator(self) -> Path:
+        return self.folder / "coordinator"
+
+    @property
+    def operator(self) -> Path:
+        return self.folder / "operator.json"
+
+    def robot(self, rid: int) -> Path:
+        return self.folder / "robots" / f"robot-{rid}.json"
+
+    def remove(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def make_secrets(run: str, n_robots: int) -> ComposeSecrets:
+    """Fresh credentials of a compose run of ``n_robots``, split as the module says."""
+    root = Path(tempfile.mkdtemp(prefix=f"gbp-swarm-{run}-"))  # mode 700
+    rc = creds.make(root / "all", n_robots, run=run)
+    out = ComposeSecrets(root)
+    for sub in (out.router, out.coordinator, out.folder / "robots"):
+        sub.mkdir(mode=0o700)
+    shutil.move(rc.users_file, out.router / rc.users_file.name)
+    shutil.move(rc.access_file, out.router / rc.access_file.name)
+    shutil.move(rc.coordinator, out.coordinator / rc.coordinator.name)
+    shutil.move(rc.operator, out.operator)
+    for i in range(n_robots):
+        shutil.move(rc.robot(i), out.robot(i))
+    rc.folder.rmdir()
+    return out
+
+
+def credentials_tar(path: Path, inside: Path = IN_CONTAINER) -> bytes:
+    """A tar of ``inside``'s folder (mode 700) holding ``path``'s bytes as ``inside``'s
+    file (mode 600, root's), to extract at ``/``'s level of ``inside.parent.parent``."""
+    buf = io.BytesIO()
+    data = path.read_bytes()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        d = tarfile.TarInfo(inside.parent.name)
+        d.type, d.mode, d.mtime = tarfile.DIRTYPE, 0o700, int(time.time())
+        tar.addfile(d)
+        f = tarfile.TarInfo(f"{inside.parent.name}/{inside.name}")
+        f.size, f.mode, f.mtime = len(data), 0o600, int(time.time())
+        tar.addfile(f, io.BytesIO(data))
+    return buf.getvalue()
+
+
+def agent_containers(client: Any, project: str, n: int, timeout: float = 120.0) -> list[Any]:
+    """The project's ``n`` agent containers in compose's container-number order (every
+    agent service: ``agent``, ``agent_a``, ``agent_b``); RuntimeError after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        found = [
+            c
+            for c in client.containers.list(
+                all=True, filters={"label": f"com.docker.compose.project={project}"}
+            )
+            if c.labels.get("com.docker.compose.service", "").startswith("agent")
+        ]
+        if len(found) >= n:
+            return sorted(
+                found,
+                key=lambda c: (
+                    c.labels.get("com.docker.compose.service", ""),
+                    int(c.labels.get("com.docker.compose.container-number", "0")),
+                ),
+            )[:n]
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"project {project}: {len(found)} of {n} agent containers")
+        time.sleep(0.5)
+
+
+def hand_out(client: Any, project: str, secrets: ComposeSecrets, n: int) -> dict[int, str]:
+    """Robot i's credentials into the i-th agent container; the placement."""
+    placement: dict[int, str] = {}
+    for rid, c in enumerate(agent_containers(client, project, n)):
+        if not c.put_archive(str(IN_CONTAINER.parent.parent), credentials_tar(secrets.robot(rid))):
+            raise RuntimeError(f"container {c.name}: the credentials of robot {rid} not copied")
+        placement[rid] = c.name
+    return placement
+
+
+def write_placement(out: Path, placement: dict[int, str]) -> Path:
+    """``out/placement.json``, written whole (a temporary name, then renamed)."""
+    path = out / PLACEMENT
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({str(k): v for k, v in placement.items()}, indent=1) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def read_placement(path: Path) -> dict[int, str] | None:
+    """The placement file's robots and containers; None while it does not exist."""
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    return {int(k): str(v) for k, v in doc.items()}
