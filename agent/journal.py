@@ -24,10 +24,7 @@ it missed. A journal of another run or instance is wiped.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +32,7 @@ from typing import Any
 import numpy as np
 
 import protocol as P
+from agent.atomic import write_atomic
 
 FORMAT = 2  # 2: one robot class (its window exits), factor constants renamed
 
@@ -56,16 +54,7 @@ class JournalState:
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:  # no fsync: a killed process's writes survive it
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    write_atomic(path, data, mode=0o600)
 
 
 # ----------------------------------------------------------------------------- graph state

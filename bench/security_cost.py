@@ -3,7 +3,8 @@ run, measured in one run. Prints a markdown table.
 
     python -m bench.security_cost --robots 32 --steps 10 --repeats 3
 
-Alternates a run with everything on (``swarm run``'s default) and one with none of it
+After one untimed run (it starts the agents' fork server and fills the caches), alternates a
+run with everything on (``swarm run``'s default) and one with none of it
 (``swarm run --insecure`` and the receivers' belief checks off), ``--repeats`` times each,
 and reports each one's median wall time and their ratio; the estimates of every run must be
 equal (the checks refuse nothing in a clean run).
@@ -45,13 +46,11 @@ def main(argv: list[str] | None = None) -> None:
     cfg = make_config(a.robots, a.steps, a.seed, a.iters)
     root = Path(tempfile.mkdtemp(prefix="bench-security-"))
     times: dict[bool, list[float]] = {True: [], False: []}
-    ref = None
+    _, ref = one(cfg, root / "warm-up", True)
     for r in range(a.repeats):
         for secure in (True, False) if r % 2 == 0 else (False, True):
             wall, est = one(cfg, root / f"{'on' if secure else 'off'}-{r}", secure)
             times[secure].append(wall)
-            if ref is None:
-                ref = est
             for x, y in zip(ref, est, strict=True):
                 assert np.array_equal(x, y), "the estimates differ between runs"
             print(f"run {r}: {'secured' if secure else 'insecure'} {wall:.1f} s", flush=True)

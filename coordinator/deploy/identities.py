@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from agent import credentials as creds
+from agent.atomic import write_atomic
 
 #: Where an agent container finds its credentials (compose.secure.yaml's SWARM_CREDENTIALS).
 IN_CONTAINER = Path("/tmp/gbp-credentials/robot.json")
@@ -127,11 +128,8 @@ def hand_out(client: Any, project: str, secrets: ComposeSecrets, n: int) -> dict
 
 def write_placement(out: Path, placement: dict[int, str]) -> Path:
     """``out/placement.json``, written whole (a temporary name, then renamed)."""
-    path = out / PLACEMENT
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({str(k): v for k, v in placement.items()}, indent=1) + "\n")
-    tmp.replace(path)
-    return path
+    doc = json.dumps({str(k): v for k, v in placement.items()}, indent=1) + "\n"
+    return write_atomic(out / PLACEMENT, doc.encode())
 
 
 def read_placement(path: Path) -> dict[int, str] | None:

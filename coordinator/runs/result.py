@@ -19,10 +19,7 @@ file.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,6 +27,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from agent.atomic import write_atomic
 from coordinator.world.scenario import Estimates
 
 Metrics = dict[str, dict[str, float]]
@@ -70,21 +68,8 @@ class RunResult:
 
 def write_json(path: Path, obj: Any) -> Path:
     """``obj`` as indented JSON at ``path``, atomically (a reader never sees half a file,
-    and a writer killed half-way leaves the previous version): written to a temporary file
-    of its own in the same folder, then renamed over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(obj, indent=1)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o644)  # as a plain write would leave it (mkstemp's is 0600)
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    return path
+    and a writer killed half-way leaves the previous version: :func:`agent.atomic.write_atomic`)."""
+    return write_atomic(path, json.dumps(obj, indent=1).encode("utf-8"))
 
 
 def accuracy_table(res: dict[str, Any], title: str = "RMSE") -> Table:

@@ -296,6 +296,18 @@ def agent_peak_memory(log_dir: Path) -> dict[str, float]:
     return out
 
 
+def exit_codes(procs: list[Any], within_s: float = 10.0) -> list[int | None]:
+    """Each agent's exit code, waited for ``within_s`` seconds in all (None: still running)."""
+    codes: list[int | None] = []
+    deadline = time.monotonic() + within_s
+    for p in procs:
+        try:
+            codes.append(p.wait(timeout=max(0.01, deadline - time.monotonic())))
+        except subprocess.TimeoutExpired:
+            codes.append(None)
+    return codes
+
+
 def security_record(run_creds: RunCredentials | None) -> dict[str, Any]:
     """What ``results.json`` says of a run's authentication and access control."""
     return {
@@ -443,14 +455,7 @@ def run_emulator(
         if on_services is not None:
             on_services(services)
         res = coord.execute()
-        codes: list[int | None] = []
-        stop_deadline = time.monotonic() + 10.0
-        for p in procs:
-            try:
-                codes.append(p.wait(timeout=max(0.01, stop_deadline - time.monotonic())))
-            except subprocess.TimeoutExpired:
-                codes.append(None)
-        res.extra["agent_exit_codes"] = codes
+        res.extra["agent_exit_codes"] = exit_codes(procs)
         res.extra["security"] = security_record(run_creds)
         res.extra["agent_max_rss_mb"] = agent_peak_memory(out_dir / "logs")
         res.extra["refused"] = agent_refusals(out_dir / "logs")
@@ -555,14 +560,7 @@ def _run_split(
             extra={k: v for k, v in doc.items() if k not in keys}, estimates=est,
             complete=doc["complete"],
         )  # fmt: skip
-        codes: list[int | None] = []
-        stop_deadline = time.monotonic() + 10.0
-        for p in procs:
-            try:
-                codes.append(p.wait(timeout=max(0.01, stop_deadline - time.monotonic())))
-            except subprocess.TimeoutExpired:
-                codes.append(None)
-        res.extra["agent_exit_codes"] = codes
+        res.extra["agent_exit_codes"] = exit_codes(procs)
         res.extra["coordinator_starts"] = services.coordinator.starts
         res.extra["security"] = security_record(run_creds)
         return res
