@@ -97,7 +97,9 @@ def _encode(msg: P.GbpBatch, blocks: list[Any], **head: int) -> bytes:
     return P.encode_gbp_batch(h["sender"], h["receiver"], h["step"], h["iteration"], blocks)
 
 
-class _Blk:
+class Blk:
+    """A block's fields, what ``protocol.encode_gbp_batch`` takes (for tests)."""
+
     def __init__(self, edge, direction, point, eta, lam) -> None:  # noqa: ANN001
         self.edge, self.direction, self.point, self.eta, self.lam = (
             edge,
@@ -107,10 +109,14 @@ class _Blk:
             lam,
         )
 
+    @property
+    def n(self) -> int:
+        return len(self.edge)
 
-def _copy(b: Any, **cols: np.ndarray) -> _Blk:
+
+def _copy(b: Any, **cols: np.ndarray) -> Blk:
     c = {k: np.array(getattr(b, k)) for k in ("edge", "direction", "point", "eta", "lam")}
-    return _Blk(**(c | cols))
+    return Blk(**(c | cols))
 
 
 def not_psd(c: Captured) -> bytes:

@@ -44,23 +44,9 @@ from coordinator.world.simulated import World, WorldConfig
 from protocol import gbpwire as W
 from protocol.codec import encode_gbp_batch
 from tests import attacker as A
+from tests.attacker import Blk
 
 HYP = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-
-
-class Blk:
-    def __init__(self, edge, direction, point, eta, lam) -> None:  # noqa: ANN001
-        self.edge, self.direction, self.point, self.eta, self.lam = (
-            edge,
-            direction,
-            point,
-            eta,
-            lam,
-        )
-
-    @property
-    def n(self) -> int:
-        return len(self.edge)
 
 
 # ----------------------------------------------------------------------------- values

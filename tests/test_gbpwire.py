@@ -38,6 +38,7 @@ from coordinator.world.simulated import World, WorldConfig
 from protocol import gbpwire as W
 from protocol.codec import encode_gbp_batch, pack_array, unpack_array
 from protocol.messages import LAM_SYM_RTOL
+from tests.attacker import Blk
 
 HYP = settings(
     max_examples=200,
@@ -50,23 +51,6 @@ SHAPES = [(1,), (2,), (3,), (6,), (3, 3), (4, 4), (2, 2), (5, 5)]
 SPECIAL = np.array([-0.0, 5e-324, 1.7976931348623157e308, -2.2250738585072014e-308, 1 / 3])
 #: Header ints at msgpack's encoding boundaries.
 EDGE_INTS = [0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1]
-
-
-class Blk:
-    """A block's fields (what ``encode_gbp_batch`` takes)."""
-
-    def __init__(self, edge, direction, point, eta, lam) -> None:
-        self.edge, self.direction, self.point, self.eta, self.lam = (
-            edge,
-            direction,
-            point,
-            eta,
-            lam,
-        )
-
-    @property
-    def n(self) -> int:
-        return len(self.edge)
 
 
 def tangent_dim(shape: tuple[int, ...]) -> int:
