@@ -420,6 +420,8 @@ def test_swarm_fault_by_hand(tmp_path: Path) -> None:
             killed = fault("kill", "3")
             at = int(killed.rsplit("applied at step", 1)[1].split()[0])
             fault("restart", "3", "--at", str(at + 2))
+
+        def anonymous():  # no credentials, while the run goes on (its own 3 s wait)
             r = swarm(
                 "fault", "kill", "1", "--run", "handrun", "--connect", endpoint,
                 "--router-timeout", "3",
@@ -427,8 +429,12 @@ def test_swarm_fault_by_hand(tmp_path: Path) -> None:
             out["anonymous"] = [(r.returncode, r.stdout + r.stderr)]
 
         threading.Thread(target=go, daemon=True).start()
+        threads.append(threading.Thread(target=anonymous, daemon=True))
+        threads[-1].start()
 
+    threads: list[threading.Thread] = []
     res = run_emulator(c, tmp_path, run="handrun", on_started=driver, faults=sched).to_json()
+    threads[0].join(30.0)
     rep = out["replies"]
     code, text = out["refused"][0]  # the command line, in its own process
     assert code == 2 and "refused: fault.kill: robot 9 does not exist (robots 0..3)" in text
