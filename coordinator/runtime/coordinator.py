@@ -610,11 +610,12 @@ class Coordinator:
         res = self.resumed
         if res is not None:
             self._restore(res)  # before the tokens' history comes in
+        resumed = None if res is None else {"events": res.events_done, "step": res.state["step"]}
+        # logged first: a join answered by the queryables of _open comes after it
+        self.log.event("start", config=self.cfg.to_dict(), run=self.run, resumed=resumed)
         self.link = RouterWatch(self.session)
         self._open()
         self._t_start = time.perf_counter()
-        resumed = None if res is None else {"events": res.events_done, "step": res.state["step"]}
-        self.log.event("start", config=self.cfg.to_dict(), run=self.run, resumed=resumed)
         self.observer.start(self.cfg.to_dict() | {"backend": "zenoh"}, self.n)
         if res is not None:
             self.wait_for_known()
