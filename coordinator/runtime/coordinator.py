@@ -213,8 +213,8 @@ class Coordinator:
 
     # ------------------------------------------------------------------ callbacks
     def _query_message(self, query: zenoh.Query, cls: type, what: str) -> Any | None:
-        """The query's payload as a ``cls`` message; None (logged as bad input, counted) if
-        it is not one."""
+        """The query's payload as a ``cls`` message that belongs on the query's key; None
+        (logged as bad input, counted) if it is not one."""
         try:
             payload = query.payload
             msg = P.decode(bytes(payload.to_bytes()) if payload is not None else b"")
@@ -222,7 +222,8 @@ class Coordinator:
                 raise P.ProtocolError(
                     f"{what}: expected {cls.model_fields['kind'].default}, got {msg.kind}"
                 )
-        except P.ProtocolError as e:
+            P.check_key(msg, str(query.key_expr))
+        except (P.ProtocolError, P.KeyExprError) as e:
             self.bad_inputs += 1
             self.log.event("bad_input", key=str(query.key_expr), reason=str(e))
             return None
@@ -235,13 +236,7 @@ class Coordinator:
         if req is None:
             return
         key = str(query.key_expr)
-        try:
-            pk = P.parse(key)
-            P.check_key(req, pk)
-        except (P.ProtocolError, P.KeyExprError) as e:
-            self.bad_inputs += 1
-            self.log.event("bad_input", key=key, reason=str(e))
-            return
+        pk = P.parse(key)  # _query_message checked it
         with self._lock:
             rid, why = self._assign(req, pk.robot)
         if rid is None:
