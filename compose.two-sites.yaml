@@ -5,6 +5,10 @@
 #   SWARM_ROBOTS=8 docker compose -f compose.two-sites.yaml up --scale agent_a=4 --scale agent_b=4
 #   swarm compose-run --sites 2 --robots 8 ...            # the same, all in one
 #
+# swarm compose-run adds compose.two-sites.secure.yaml (unless --insecure): every session
+# authenticated, the run's access rules at both routers, and the link between the routers
+# over mutual TLS.
+#
 # router_a listens on site_a and the backbone; router_b on site_b and the backbone and
 # connects to router_a (retried until it answers). The coordinator sits on site A; robots on
 # site B reach it only through the two routers. Settings and mounts as in compose.yaml.
@@ -44,8 +48,12 @@ services:
     command: ["python", "-m", "coordinator.runtime.router", "--listen", "tcp/0.0.0.0:7447"]
     environment:
       RUST_LOG: ${RUST_LOG:-warn}
-    networks: [site_a, backbone]
+    networks:
+      site_a: {}
+      backbone:
+        aliases: [router-a]  # the name in its certificate (compose.two-sites.secure.yaml)
     healthcheck: *router-health
+    init: true              # the router a child of an init: a crash of it restarts the container
     restart: unless-stopped
 
   router_b:
@@ -54,13 +62,19 @@ services:
               "--connect", "tcp/router_a:7447"]
     environment:
       RUST_LOG: ${RUST_LOG:-warn}
-    networks: [site_b, backbone]
+    networks:
+      site_b: {}
+      backbone:
+        aliases: [router-b]
     healthcheck: *router-health
+    init: true              # the router a child of an init: a crash of it restarts the container
     restart: unless-stopped
 
   coordinator:
     image: *image
     command: ["swarm", "coordinator"]
+    init: true              # a crash of the coordinator restarts the container (not docker kill)
+    restart: on-failure:3   # ... which resumes the run from its journal (SWARM_RESUME)
     environment:
       <<: *swarm-env
       SWARM_ROUTER: tcp/router_a:7447
@@ -88,6 +102,7 @@ services:
       SWARM_REPORT_TIMEOUT:
       SWARM_RERUN_CONNECT:
       SWARM_RERUN_SAVE:
+      SWARM_RESUME: ${SWARM_RESUME:-1}  # a restarted coordinator goes on from its journal
     networks: [site_a]
     extra_hosts: ["host.docker.internal:host-gateway"]
     volumes:

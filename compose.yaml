@@ -51,11 +51,14 @@ services:
       timeout: 3s
       retries: 15
       start_period: 5s
+    init: true              # the router a child of an init: a crash of it restarts the container
     restart: unless-stopped
 
   coordinator:
     image: *image
     command: ["swarm", "coordinator"]
+    init: true              # a crash of the coordinator restarts the container (not docker kill)
+    restart: on-failure:3   # ... which resumes the run from its journal (SWARM_RESUME)
     environment:
       <<: *swarm-env
       SWARM_ROBOTS: ${SWARM_ROBOTS:-8}
@@ -83,6 +86,7 @@ services:
       SWARM_REPORT_TIMEOUT:
       SWARM_RERUN_CONNECT:    # the live view (docs/design/view.md)
       SWARM_RERUN_SAVE:
+      SWARM_RESUME: ${SWARM_RESUME:-1}  # a restarted coordinator goes on from its journal
     networks: [swarm]
     extra_hosts: ["host.docker.internal:host-gateway"]   # a viewer on the host (--rerun)
     volumes:

@@ -8,6 +8,9 @@ A run's credential folder (``<out>/credentials``, mode 0700) holds::
     coordinator.json     {"user": "coordinator", "password": ...}
     operator.json        the same for ``swarm fault``
     robot-<i>.json       robot i's
+    router-<s>.json      with several sites: site s's router, towards the others
+    tls/                 with several sites: the run's authority and each router's
+                         certificate and key (:mod:`agent.certificates`)
 
 every file mode 0600. Passwords are 32 random bytes from :mod:`secrets` (URL-safe base64).
 They live only there: never in an image, an environment variable or the repository.
@@ -22,7 +25,16 @@ import stat
 from dataclasses import dataclass
 from pathlib import Path
 
-from protocol.access import COORDINATOR, OPERATOR, access_control, robot_of_user, robot_user
+from agent import certificates
+from agent.atomic import write_private
+from protocol.access import (
+    COORDINATOR,
+    OPERATOR,
+    access_control,
+    robot_of_user,
+    robot_user,
+    router_user,
+)
 
 USERS_FILE = "users.txt"
 ACCESS_FILE = "access.json"
@@ -50,17 +62,8 @@ class Credentials:
         return {"user": self.user, "password": self.password}
 
 
-def _write_private(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` created with mode 0600 (never readable by others, not
-    even for a moment)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.chmod(path, 0o600)
-
-
 def save(path: Path, cred: Credentials) -> Path:
-    _write_private(path, json.dumps({"user": cred.user, "password": cred.password}) + "\n")
+    write_private(path, json.dumps({"user": cred.user, "password": cred.password}) + "\n")
     return path
 
 
@@ -119,20 +122,38 @@ class RunCredentials:
     def operator(self) -> Path:
         return self.path(OPERATOR)
 
+    def router(self, site: int) -> Path:
+        return self.path(router_user(site))
 
-def make(folder: Path, n_robots: int, run: str | None = None) -> RunCredentials:
+    def tls(self, site: int) -> certificates.TlsFiles:
+        """Site ``site``'s router's authority, certificate and key."""
+        d, name = self.folder / "tls", router_user(site)
+        return certificates.TlsFiles(d / certificates.CA_FILE, d / f"{name}.pem", d / f"{name}.key")
+
+
+def make(folder: Path, n_robots: int, run: str | None = None, sites: int = 1) -> RunCredentials:
     """Fresh credentials for a run of ``n_robots`` in ``folder`` (made mode 0700; files
-    of an earlier run there are replaced); with ``run``, its access rules too."""
+    of an earlier run there are replaced); with ``run``, its access rules too. With
+    ``sites`` > 1, an identity and a TLS certificate for each site's router, whose
+    certificate names it (``router-a``) as host as well as ``localhost`` and 127.0.0.1."""
+    if sites < 1:
+        raise ValueError(f"sites: must be at least 1, got {sites}")
     folder.mkdir(parents=True, exist_ok=True)
     os.chmod(folder, 0o700)
-    users = [COORDINATOR, OPERATOR, *(robot_user(i) for i in range(n_robots))]
+    routers = [router_user(s) for s in range(sites)] if sites > 1 else []
+    users = [COORDINATOR, OPERATOR, *(robot_user(i) for i in range(n_robots)), *routers]
     out = RunCredentials(folder)
     lines = []
     for user in users:
         cred = Credentials(user, secrets.token_urlsafe(32))
         save(out.path(user), cred)
         lines.append(f"{cred.user}:{cred.password}\n")
-    _write_private(out.users_file, "".join(lines))
+    write_private(out.users_file, "".join(lines))
     if run is not None:
-        _write_private(out.access_file, json.dumps(access_control(run, n_robots), indent=1))
+        acl = access_control(run, n_robots, sites)
+        write_private(out.access_file, json.dumps(acl, indent=1))
+    if routers:
+        tls = folder / "tls"
+        tls.mkdir(mode=0o700, exist_ok=True)
+        certificates.make(tls, {r: [r, "localhost", "127.0.0.1"] for r in routers})
     return out

@@ -9,7 +9,10 @@ connecting to a router waits for it (``timeout_ms = -1``) instead of failing at 
 Authentication and access control (``security``): a client gives its user name and password
 (:mod:`agent.credentials`); a router checks them against its dictionary file and enforces
 the run's access rules (:mod:`protocol.access`). Without them a session neither gives nor
-asks for anything: the trusted bench of ``--insecure``.
+asks for anything: the trusted bench of ``--insecure``. TLS (``security.tls``,
+:mod:`agent.certificates`) is for the ``tls/`` endpoints of links that leave a host: a
+session checks the other end's certificate against the run's authority, and a router shows
+its own and asks for the other router's (mutual TLS).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from agent.certificates import TlsFiles
 from agent.credentials import Credentials
 
 MODES = ("peer", "client", "router")
@@ -32,11 +36,29 @@ ROUTER_TIMEOUT_HELP = "wait for the router's port to accept connections before f
 class Security:
     """What a session proves and enforces: ``credentials`` (its own identity, for a client
     or a router that connects to another), ``users_file`` (a router's dictionary of
-    accepted identities) and ``access`` (a router's ``access_control`` block)."""
+    accepted identities), ``access`` (a router's ``access_control`` block) and ``tls``
+    (the authority, and a router's own certificate, for ``tls/`` links)."""
 
     credentials: Credentials | None = None
     users_file: Path | None = None
     access: dict[str, Any] | None = None
+    tls: TlsFiles | None = None
+
+
+def tls_block(tls: TlsFiles) -> dict[str, Any]:
+    """Zenoh's ``transport.link.tls`` for ``tls``: the authority to check the other end
+    by; with a certificate, the same one to listen and to connect with, and mutual TLS (the
+    other end must show a certificate of the authority too)."""
+    out: dict[str, Any] = {"root_ca_certificate": str(tls.ca), "verify_name_on_connect": True}
+    if tls.cert is not None and tls.key is not None:
+        out |= {
+            "listen_certificate": str(tls.cert),
+            "listen_private_key": str(tls.key),
+            "connect_certificate": str(tls.cert),
+            "connect_private_key": str(tls.key),
+            "enable_mtls": True,
+        }
+    return out
 
 
 def config_dict(
@@ -82,6 +104,8 @@ def config_dict(
             if mode == "client":
                 raise ValueError("security.access: only a router or a peer enforces access")
             cfg["access_control"] = security.access
+        if security.tls is not None:
+            cfg["transport"].setdefault("link", {})["tls"] = tls_block(security.tls)
     return cfg
 
 
@@ -111,12 +135,16 @@ class RouterUnreachableError(RuntimeError):
     """No endpoint to connect to answered in time; the message names the setting."""
 
 
+#: Zenoh's link protocols that run over one TCP connection (a port a health check can try).
+TCP_PROTOCOLS = ("tcp", "tls")
+
+
 def tcp_address(endpoint: str) -> tuple[str, int]:
-    """``tcp/HOST:PORT`` (HOST may be ``[v6]``) -> (host, port); wildcards map to loopback.
-    ValueError for anything else."""
+    """``tcp/HOST:PORT`` or ``tls/HOST:PORT`` (HOST may be ``[v6]``) -> (host, port);
+    wildcards map to loopback. ValueError for anything else."""
     proto, sep, addr = endpoint.partition("/")
-    if not sep or proto != "tcp":
-        raise ValueError(f"not a tcp endpoint: {endpoint!r}")
+    if not sep or proto not in TCP_PROTOCOLS:
+        raise ValueError(f"not a tcp or tls endpoint: {endpoint!r}")
     addr = addr.split("#", 1)[0].split("?", 1)[0]  # drop endpoint metadata/config
     host, sep, port = addr.rpartition(":")
     if not sep or not port.isdigit():
@@ -132,11 +160,11 @@ def tcp_address(endpoint: str) -> tuple[str, int]:
 def wait_for_router(endpoints: Sequence[str], timeout_s: float, setting: str) -> None:
     """Return once one TCP endpoint of ``endpoints`` accepts a connection; raise
     RouterUnreachableError naming ``setting`` and the endpoints after ``timeout_s``.
-    Endpoints of other protocols are not checked (Zenoh will wait for them)."""
+    Endpoints of other protocols than tcp and tls are not checked (Zenoh will wait)."""
     where = setting if "=" in setting else f"{setting}={','.join(endpoints)!r}"
     tcp = []
     for ep in endpoints:
-        if ep.partition("/")[0] != "tcp":
+        if ep.partition("/")[0] not in TCP_PROTOCOLS:
             return
         try:
             tcp.append(tcp_address(ep))

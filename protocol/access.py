@@ -6,6 +6,8 @@ Identities are Zenoh user names (``transport.auth.usrpwd``)::
     robot-<i>     robot i: publishes only its own output, hears only what is addressed to it
     coordinator   the world and run control: control, sensing, joins, faults
     operator      asks for faults by hand (``swarm fault``), nothing else
+    router-<s>    the router of site s (a, b, ...) to the other sites' routers: relays the
+                  run's keys; matched by the common name of its certificate (mutual TLS)
 
 Rules, on the keys of :mod:`protocol.keys` (``<run>`` fixed, every other key denied)::
 
@@ -20,6 +22,8 @@ Rules, on the keys of :mod:`protocol.keys` (``<run>`` fixed, every other key den
                  subscribe  robot/*/state, liveliness alive/*
                  receives   robot/*/state, queries on ctl/join/* and ctl/fault, alive/*
     operator     query      ctl/fault, and receives its replies
+    router-<s>   everything on the run's keys, both ways (each router checks its own
+                 clients; a message from another site was checked at that site's router)
 
 "receives" are egress rules: the router forwards a message to a session only where the
 rule allows it, whatever that session subscribed to. Each identity is also told of the
@@ -43,17 +47,26 @@ from protocol import keys
 COORDINATOR = "coordinator"
 OPERATOR = "operator"
 _ROBOT_RE = re.compile(r"robot-(0|[1-9][0-9]*)")
+_SITES = "abcdefghijklmnopqrstuvwxyz"
 
 #: Zenoh's message kinds, as its ACL names them.
 _PUT = ["put", "delete"]
 _SUB = ["declare_subscriber"]
 _QUERYABLE = ["declare_queryable"]
 _LIVE_SUB = ["declare_liveliness_subscriber", "liveliness_query"]
+_EVERY = [*_PUT, *_SUB, *_QUERYABLE, "query", "reply", "liveliness_token", *_LIVE_SUB]
 
 
 def robot_user(rid: int) -> str:
     """Robot ``rid``'s user name."""
     return f"robot-{keys.validate_robot_id(rid)}"
+
+
+def router_user(site: int) -> str:
+    """The identity (certificate common name) of site ``site``'s router: router-a, -b, ..."""
+    if not 0 <= site < len(_SITES):
+        raise ValueError(f"site: must be 0..{len(_SITES) - 1}, got {site!r}")
+    return f"router-{_SITES[site]}"
 
 
 def robot_of_user(user: str) -> int | None:
@@ -129,9 +142,18 @@ def operator_rules(run: str) -> list[dict[str, Any]]:
     ]
 
 
-def access_control(run: str, n_robots: int) -> dict[str, Any]:
-    """Zenoh's ``access_control`` block for a run of ``n_robots``: default deny, one
-    subject and one policy per identity."""
+def router_rules(run: str, router: str) -> list[dict[str, Any]]:
+    """A site router's rules at another site's router: relay every message of the run."""
+    return [
+        _rule(f"{router}-relay-in", _EVERY, [keys.run_wildcard(run)], "ingress"),
+        _rule(f"{router}-relay-out", _EVERY, [keys.run_wildcard(run)], "egress"),
+    ]
+
+
+def access_control(run: str, n_robots: int, sites: int = 1) -> dict[str, Any]:
+    """Zenoh's ``access_control`` block for a run of ``n_robots`` over ``sites`` routers:
+    default deny, one subject and one policy per identity (the same block at every
+    router: a router's own subject never matches at itself)."""
     keys.validate_run(run)
     if n_robots < 1:
         raise ValueError(f"n_robots: must be at least 1, got {n_robots}")
@@ -139,15 +161,22 @@ def access_control(run: str, n_robots: int) -> dict[str, Any]:
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
 
-    def add(user: str, its_rules: list[dict[str, Any]]) -> None:
+    if sites < 1:
+        raise ValueError(f"sites: must be at least 1, got {sites}")
+
+    def add(user: str, its_rules: list[dict[str, Any]], by: str = "usernames") -> None:
         rules.extend(its_rules)
-        subjects.append({"id": user, "usernames": [user]})
+        subjects.append({"id": user, by: [user]})
         policies.append({"id": user, "rules": [r["id"] for r in its_rules], "subjects": [user]})
 
     add(COORDINATOR, coordinator_rules(run))
     add(OPERATOR, operator_rules(run))
     for rid in range(n_robots):
         add(robot_user(rid), robot_rules(run, rid))
+    if sites > 1:
+        for site in range(sites):
+            name = router_user(site)
+            add(name, router_rules(run, name), by="cert_common_names")
     return {
         "enabled": True,
         "default_permission": "deny",

@@ -43,16 +43,24 @@ def router_endpoint(procs: list[Any]) -> str:
 
 
 class Attacker:
-    """Captures every batch on ``swarm/<run>/robot/*/gbp/*`` and puts bytes on any key."""
+    """Captures every batch on ``listen`` (default ``swarm/<run>/robot/*/gbp/*``: all of
+    them, which only a run without access rules lets it hear) and puts bytes on any key."""
 
-    def __init__(self, endpoint: str, run: str, config: zenoh.Config | None = None) -> None:
+    def __init__(
+        self,
+        endpoint: str,
+        run: str,
+        config: zenoh.Config | None = None,
+        listen: str | None = None,
+    ) -> None:
         self.run = run
         self.session = zenoh.open(config or zenoh_config("client", (endpoint,), ()))
         self.captured: list[Captured] = []
         self.sent: list[tuple[str, str]] = []  # (what, key) of every forged batch put
         self._cv = threading.Condition()
         self._sub = self.session.declare_subscriber(
-            f"swarm/{run}/robot/*/gbp/*", zenoh.handlers.Callback(self._on, indirect=False)
+            listen or f"swarm/{run}/robot/*/gbp/*",
+            zenoh.handlers.Callback(self._on, indirect=False),
         )
 
     def _on(self, sample: zenoh.Sample) -> None:
@@ -119,15 +127,16 @@ def _copy(b: Any, **cols: np.ndarray) -> Blk:
     return Blk(**(c | cols))
 
 
-def not_psd(c: Captured) -> bytes:
-    """The batch with its first Lambda negated: a belief of negative certainty."""
+def not_psd(c: Captured, **head: int) -> bytes:
+    """The batch with its first Lambda negated: a belief of negative certainty (``head``:
+    header fields to change, e.g. ``sender``, ``receiver``)."""
     blocks = [_copy(b) for b in c.msg.blocks]
     lam = blocks[0].lam
     lam[0] = -lam[0] - np.eye(lam.shape[1])
-    return _encode(c.msg, blocks)
+    return _encode(c.msg, blocks, **head)
 
 
-def bad_rotation(c: Captured) -> bytes:
+def bad_rotation(c: Captured, **head: int) -> bytes:
     """The batch with its first block's messages at SE(3) points whose rotation is off
     orthonormal by 1e-3 (the robots share markers in R^n: no real batch has a rotation)."""
     b = c.msg.blocks[0]
@@ -135,11 +144,12 @@ def bad_rotation(c: Captured) -> bytes:
     point = np.tile(np.eye(4), (n, 1, 1))
     point[:, 0, 0] += 1e-3
     forged = _copy(b, point=point, eta=np.zeros((n, 6)), lam=np.tile(np.eye(6), (n, 1, 1)))
-    return _encode(c.msg, [forged, *(_copy(x) for x in c.msg.blocks[1:])])
+    return _encode(c.msg, [forged, *(_copy(x) for x in c.msg.blocks[1:])], **head)
 
 
-def readdressed(c: Captured, sender: int, step: int, iteration: int) -> bytes:
-    """The messages of ``c`` (another robot's batch to the same receiver) as if ``sender``
-    had sent them at (``step``, ``iteration``): edges of another robot pair."""
+def readdressed(c: Captured, sender: int, step: int, iteration: int, **head: int) -> bytes:
+    """The messages of ``c`` (another robot's batch to the same receiver, or with
+    ``receiver`` to another one) as if ``sender`` had sent them at (``step``,
+    ``iteration``): edges of another robot pair."""
     blocks = [_copy(b) for b in c.msg.blocks]
-    return _encode(c.msg, blocks, sender=sender, step=step, iteration=iteration)
+    return _encode(c.msg, blocks, sender=sender, step=step, iteration=iteration, **head)

@@ -29,12 +29,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import protocol as P
+from agent import credentials as C
 from agent.exchange import SenderCheck, encode_outgoing, incoming, outgoing_stacked
 from agent.gbp import keys as K
 from agent.gbp.settings import GBPSettings
 from agent.lie import SE3
 from agent.node import Agent, AgentConfig
 from agent.robot import Robot
+from agent.session import Security, zenoh_config
 from agent.transport import Inbox, ReceiveQueue, gbp_sender
 from coordinator.runs.config import RunConfig
 from coordinator.runs.inproc import run_gbp
@@ -584,39 +586,25 @@ def step_done(out: Path, step: int) -> bool:
     return log.exists() and f'"step_done", "fields": {{"step": {step},' in log.read_text()
 
 
-def attack(out: Path, run: str, errors: list, forged: Counter):  # noqa: ANN201
-    """An ``on_started`` callback: an attacker thread that, in step 1, republishes a real
-    batch as it is (a retransmission), made non-PSD and with a bad rotation (same key,
-    same iteration), and puts a robot's batch to a receiver under another sender's key,
-    dated (2, 0); once step 2 is done, replays the batches of (1, 0)."""
+def wait_step_done(out: Path, step: int, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not step_done(out, step) and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+
+def in_background(open_attacker, script, errors: list):  # noqa: ANN001, ANN201
+    """An ``on_started`` callback: a thread that opens ``open_attacker(procs)`` and runs
+    ``script(attacker)``; what goes wrong is appended to ``errors``."""
 
     def on_started(procs) -> None:  # noqa: ANN001
         def go() -> None:
             try:
-                att = A.Attacker(A.router_endpoint(procs), run)
+                att = open_attacker(procs)
             except Exception as e:  # noqa: BLE001
                 errors.append(e)
                 return
             try:
-                full = att.wait_for(lambda c: c.at == (1, 1) and c.msg.n_messages > 0)
-                att.put("copy", full.key, full.data)  # a retransmission: not an attack
-                forged["copy"] += 1
-                for what, f in (("not_psd", A.not_psd), ("rotation", A.bad_rotation)):
-                    att.put(what, full.key, f(full))
-                    forged[what] += 1
-                # q's batch to r, as if s had sent it: edges of another robot pair
-                q_to_r = att.wait_for(lambda c: c.at == (1, 2) and c.msg.n_messages > 0)
-                r, q = q_to_r.msg.receiver, q_to_r.msg.sender
-                s = next(x for x in range(5) if x not in (r, q))
-                att.put("edge", P.gbp_key(run, r, s), A.readdressed(q_to_r, s, 2, 0))
-                forged["edge"] += 1
-                old = [c for c in att.captured if c.at == (1, 0)]
-                deadline = time.monotonic() + 60
-                while not step_done(out, 2) and time.monotonic() < deadline:
-                    time.sleep(0.02)
-                for c in old:
-                    att.put("replay", c.key, c.data)
-                    forged["replay"] += 1
+                script(att)
                 time.sleep(0.3)
             except Exception as e:  # noqa: BLE001
                 errors.append(e)
@@ -628,10 +616,67 @@ def attack(out: Path, run: str, errors: list, forged: Counter):  # noqa: ANN201
     return on_started
 
 
+def attack(out: Path, run: str, errors: list, forged: Counter):  # noqa: ANN201
+    """An ``on_started`` callback: an attacker thread that, in step 1, republishes a real
+    batch as it is (a retransmission), made non-PSD and with a bad rotation (same key,
+    same iteration), and puts a robot's batch to a receiver under another sender's key,
+    dated (2, 0); once step 2 is done, replays the batches of (1, 0)."""
+
+    def script(att: A.Attacker) -> None:
+        full = att.wait_for(lambda c: c.at == (1, 1) and c.msg.n_messages > 0)
+        att.put("copy", full.key, full.data)  # a retransmission: not an attack
+        forged["copy"] += 1
+        for what, f in (("not_psd", A.not_psd), ("rotation", A.bad_rotation)):
+            att.put(what, full.key, f(full))
+            forged[what] += 1
+        # q's batch to r, as if s had sent it: edges of another robot pair
+        q_to_r = att.wait_for(lambda c: c.at == (1, 2) and c.msg.n_messages > 0)
+        r, q = q_to_r.msg.receiver, q_to_r.msg.sender
+        s = next(x for x in range(5) if x not in (r, q))
+        att.put("edge", P.gbp_key(run, r, s), A.readdressed(q_to_r, s, 2, 0))
+        forged["edge"] += 1
+        old = [c for c in att.captured if c.at == (1, 0)]
+        wait_step_done(out, 2)
+        for c in old:
+            att.put("replay", c.key, c.data)
+            forged["replay"] += 1
+
+    return in_background(lambda procs: A.Attacker(A.router_endpoint(procs), run), script, errors)
+
+
+def attack_as_robot(out: Path, run: str, q: int, errors: list, forged: Counter):  # noqa: ANN201
+    """An ``on_started`` callback: an attacker holding robot ``q``'s credentials (the run is
+    authenticated, so it hears only ``q``'s inbox and puts only ``q``'s batches). It takes a
+    real batch p -> q of step 1 and sends, as q: that batch to p, made non-PSD and with a bad
+    rotation; to a third robot r, dated (2, 0) (edges q does not hold a side of there); and,
+    once step 2 is done, to p dated (1, 0) (a replay)."""
+
+    def open_attacker(procs) -> A.Attacker:  # noqa: ANN001
+        endpoint = A.router_endpoint(procs)
+        me = C.load(C.RunCredentials(out / "credentials").robot(q))
+        conf = zenoh_config("client", (endpoint,), (), security=Security(credentials=me))
+        return A.Attacker(endpoint, run, config=conf, listen=P.gbp_inbox(run, q))
+
+    def script(att: A.Attacker) -> None:
+        full = att.wait_for(lambda c: c.at == (1, 1) and c.msg.n_messages > 0)
+        p = full.msg.sender
+        r = next(x for x in range(5) if x not in (p, q))
+        for what, f in (("not_psd", A.not_psd), ("rotation", A.bad_rotation)):
+            att.put(what, P.gbp_key(run, p, q), f(full, sender=q, receiver=p))
+            forged[what] += 1
+        att.put("edge", P.gbp_key(run, r, q), A.readdressed(full, q, 2, 0, receiver=r))
+        forged["edge"] += 1
+        wait_step_done(out, 2)
+        att.put("replay", P.gbp_key(run, p, q), A.readdressed(full, q, 1, 0, receiver=p))
+        forged["replay"] += 1
+
+    return in_background(open_attacker, script, errors)
+
+
 def emulate(cfg: RunConfig, out: Path, **kw) -> object:  # noqa: ANN003
     """``run_emulator`` without authentication or access control, so that the attacker
     reaches every key: a stronger attacker than a robot whose credentials confine it to its
-    own keys (tests/test_security.py), which can send these batches on its own key only."""
+    own keys (:func:`attack_as_robot`), which can send these batches on its own keys only."""
     return run_emulator(cfg, out, secure=False, **kw)
 
 
@@ -680,3 +725,27 @@ def test_wrong_batches_with_valid_framing_are_refused_live(tmp_path: Path) -> No
     assert set(rejected) == {"not_psd", "rotation", "edge", "replay"}
     assert res.extra["refused"]["rejected"] == dict(sorted(rejected.items()))  # results.json
     assert res.extra["refused"]["duplicates"] == duplicates
+
+
+def test_wrong_batches_from_a_robots_own_credentials_are_refused_live(tmp_path: Path) -> None:
+    """The same attacks in an authenticated run, by a process holding robot 2's credentials
+    (the router lets it put only robot 2's batches): each refused by its receiver under its
+    check, and the estimates are bit for bit the clean run's."""
+    cfg = config()
+    ref = run_gbp(cfg)
+    run, errors, forged = "beliefs-auth", [], Counter()
+    on_started = attack_as_robot(tmp_path, run, 2, errors, forged)
+    res = run_emulator(cfg, tmp_path, run=run, on_started=on_started)
+    assert not errors, errors
+    assert res.extra["security"]["access_control"] is True
+    assert forged == Counter(not_psd=1, rotation=1, edge=1, replay=1)
+    for a, b in zip(ref.estimates, res.estimates, strict=True):
+        np.testing.assert_array_equal(a, b)  # exactly the clean run
+    rejected: Counter = Counter()
+    for recs in agent_logs(tmp_path):
+        for rec in recs:
+            if rec["event"] == "batch_rejected":
+                assert rec["fields"]["sender"] == 2, rec
+                rejected[rec["fields"]["check"]] += 1
+    assert rejected == forged
+    assert res.extra["refused"]["rejected"] == dict(sorted(rejected.items()))

@@ -159,10 +159,104 @@ def test_acceptance_run_with_faults(tmp_path: Path) -> None:
 
 @requires_docker
 def test_two_sites_with_connected_routers(tmp_path: Path) -> None:
+    """Two sites, authenticated: each router enforces the run's rules on its own site, the
+    routers talk over mutual TLS (router_b to router-a's certificate name), and robots of
+    both sites run the lockstep to its end."""
     out = tmp_path / "twosites"
-    res = compose_run(out, "--sites 2 --robots 4 --steps 5 --iters 5 --insecure", timeout=600)
+    res = compose_run(out, "--sites 2 --robots 4 --steps 5 --iters 5", timeout=600)
     assert len(res["history"]) == 5 and set(res["per_robot_final"]) == {"0", "1", "2", "3"}
+    sec = res["compose"]["security"]
+    assert sec["authentication"] == "usrpwd" and sec["access_control"] is True
+    assert sec["tls"] == "mutual, between the site routers"
+    placement = sec["placement"]
+    assert sorted(placement) == ["0", "1", "2", "3"]
+    sites = ["agent_a" if "agent_a" in placement[k] else "agent_b" for k in "0123"]
+    assert sites == ["agent_a", "agent_a", "agent_b", "agent_b"], placement
     log = (out / "compose.log").read_text()
-    assert '"connect": ["tcp/router_a:7447"]' in log  # router_b connects to router_a
+    assert '"connect": ["tls/router-a:7448"]' in log  # router_b connects to router_a
+    ups = [json.loads(x.split("| ", 1)[1]) for x in log.splitlines() if '"router_up"' in x]
+    assert len(ups) == 2 and all(u["fields"]["tls"] and u["fields"]["access_control"] for u in ups)
     assert len(agent_logs(out)) == 4
     assert leftovers(res["compose"]["project"]) == []
+
+
+def crash(project: str, service: str, marker: str) -> str:
+    """Kill (SIGKILL) the process of ``service`` whose command line holds ``marker``, from
+    inside its container, as a crash (not ``docker kill``, after which Docker restarts
+    nothing); the container's init then exits and its restart policy starts it again."""
+    import docker
+
+    client = docker.from_env()
+    (c,) = client.containers.list(
+        filters={"label": [f"com.docker.compose.project={project}",
+                           f"com.docker.compose.service={service}"]}
+    )  # fmt: skip
+    code = (
+        "import os,signal\n"
+        "for p in os.listdir('/proc'):\n"
+        "    if p.isdigit() and int(p) not in (1, os.getpid()):\n"
+        "        try: cmd = open(f'/proc/{p}/cmdline','rb').read()\n"
+        "        except OSError: continue\n"
+        f"        if {marker.encode()!r} in cmd: os.kill(int(p), signal.SIGKILL); print(p)\n"
+    )
+    r = c.exec_run(["python", "-c", code])
+    assert r.exit_code == 0 and r.output.strip(), r.output
+    return c.name
+
+
+@requires_docker
+def test_router_and_coordinator_crash_and_the_run_goes_on(tmp_path: Path) -> None:
+    """Authenticated compose run of 4 robots: the router process crashes after step 2 (its
+    container restarts it: `init`, `restart: unless-stopped`), the coordinator crashes
+    after step 5 (restarted by `restart: on-failure`, it resumes from its journal with
+    SWARM_RESUME). The run completes with the metrics of `swarm sim` with the same options,
+    every step's and the final ones, exactly."""
+    import threading
+    import time
+
+    opts = "--robots 4 --steps 8 --iters 5 --seed 1"
+    out, project = tmp_path / "crashes", "gbp-crashes"
+    crashed: dict[str, str] = {}
+
+    def wait_step(step: int, timeout: float = 400.0) -> None:
+        log, deadline = out / "coordinator.jsonl", time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if log.exists() and any(
+                '"step_done"' in x and json.loads(x)["fields"]["step"] == step
+                for x in log.read_text().splitlines()
+                if x.endswith("}")
+            ):
+                return
+            time.sleep(0.05)
+        raise AssertionError(f"step {step} never done")
+
+    def chaos() -> None:
+        try:
+            wait_step(2)
+            crashed["router"] = crash(project, "router", "coordinator.runtime.router")
+            wait_step(5)
+            crashed["coordinator"] = crash(project, "coordinator", "coordinator")
+        except Exception as e:  # reported by the asserts below
+            crashed["error"] = repr(e)
+
+    t = threading.Thread(target=chaos, daemon=True)
+    t.start()
+    res = compose_run(out, opts, "--project", project, timeout=900)
+    t.join(5.0)
+    assert set(crashed) == {"router", "coordinator"}, crashed
+    assert res["complete"] is True and [h["step"] for h in res["history"]] == list(range(1, 9))
+    coord = [json.loads(x) for x in (out / "coordinator.jsonl").read_text().splitlines()]
+    starts = [r for r in coord if r["event"] == "start"]
+    assert len(starts) == 2 and starts[1]["fields"]["resumed"]["step"] >= 5
+    log = (out / "compose.log").read_text()
+    assert log.count('"router_up"') == 2  # the router came back
+    assert res["left"] == [] and res["rejoined"] == []
+    ref_out = tmp_path / "sim"
+    r = subprocess.run(
+        [sys.executable, "-m", "coordinator.cli", "sim", *opts.split(), "--out", str(ref_out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    ref = json.loads((ref_out / "results.json").read_text())
+    assert res["final"] == ref["final"] and res["history"] == ref["history"]
+    assert leftovers(project) == []

@@ -30,6 +30,7 @@ LAYERS: list[tuple[str, ...]] = [
         "agent.envsettings",
         "agent.session",
         "agent.credentials",
+        "agent.certificates",
         "agent.atomic",
         "agent.warmup",
         "agent.view",

@@ -8,7 +8,8 @@ or multiplied in another order may the last bits differ). The compiled linearisa
 (``agent/kernels/factors.py``, 1.2e-15 from numpy's per factor) round differently from the
 numpy ones the runs were recorded with: measured, every run stays within 5e-13 but the
 120 s MR.CLAM one, whose 120 steps with a window carry it to 2.4e-9 (:data:`TOLERANCE`);
-with ``FactorGraph.compiled_linearise = False`` every GBP number is bitwise the recording.
+with ``FactorGraph.compiled_linearise = False`` every GBP number is bitwise the recording,
+numpy dispatching as on the recording machine (without AVX-512: :func:`numpy_as_recorded`).
 """
 
 from __future__ import annotations
@@ -108,16 +109,53 @@ def test_block_gauss_seidel_gives_the_recorded_metrics(name):
     assert (res["accepted"], res["rejected"]) == (rec["accepted"], rec["rejected"])
 
 
-@pytest.mark.parametrize("name", ["sim_calib", "sim_nocalib_outliers_range"])
-def test_numpy_linearisation_gives_the_recordings_bitwise(name, tmp_path, monkeypatch):
-    """With the numpy linearisations the compiled phases are the recorded engine's
-    arithmetic: every number equal to the last bit."""
-    from agent.gbp.graph import FactorGraph
-    from coordinator import cli
+#: numpy's kernels for AVX-512 (``X86_V4`` and up): the recordings were made on a machine
+#: without them, and numpy's own sums and products round otherwise with them (measured on
+#: an AVX-512 machine: the recorded runs within 5e-13 relative, not bitwise).
+AVX512 = ("X86_V4", "AVX512_ICL", "AVX512_SPR")
 
-    monkeypatch.setattr(FactorGraph, "compiled_linearise", False)
+
+def numpy_as_recorded() -> dict[str, str]:
+    """The environment under which numpy dispatches as on the recording machine (its
+    AVX-512 kernels off where this machine has them; ``NPY_DISABLE_CPU_FEATURES``)."""
+    import os
+
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    off = [f for f in AVX512 if f in __cpu_dispatch__ and __cpu_features__.get(f)]
+    env = dict(os.environ)
+    if off:
+        env["NPY_DISABLE_CPU_FEATURES"] = " ".join(off)
+    return env
+
+
+@pytest.mark.parametrize("name", ["sim_calib", "sim_nocalib_outliers_range"])
+def test_numpy_linearisation_gives_the_recordings_bitwise(name, tmp_path):
+    """With the numpy linearisations the compiled phases are the recorded engine's
+    arithmetic: every number equal to the last bit (numpy dispatching as on the recording
+    machine: :func:`numpy_as_recorded`; a process of its own, since numpy reads that
+    setting when it is imported)."""
+    import subprocess
+    import sys
+
     rec = RECORDED["cli"][name]
-    assert cli.main([*rec["argv"], "--out", str(tmp_path)]) == 0
+    code = (
+        "import sys\n"
+        "from agent.gbp.graph import FactorGraph\n"
+        "from coordinator import cli\n"
+        "FactorGraph.compiled_linearise = False\n"
+        "sys.exit(cli.main(sys.argv[1:]))\n"
+    )
+    argv = [*rec["argv"], "--out", str(tmp_path)]
+    r = subprocess.run(
+        [sys.executable, "-c", code, *argv],
+        cwd=Path(__file__).resolve().parents[1],
+        env=numpy_as_recorded(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads((tmp_path / "results.json").read_text())
     assert res["final"] == rec["final"] and res["initial"] == rec["initial"]
     assert [h["metrics"] for h in res["history"]] == rec["history"]

@@ -222,7 +222,9 @@ def test_robot_five_cannot_speak_for_others_live(tmp_path, n):
         assert a.done.wait(60.0), "the attacker never got going"
 
     run = "attacked"
-    res = run_emulator(cfg, tmp_path, run=run, on_started=started)
+    res = run_emulator(
+        cfg, tmp_path, run=run, on_started=started, router="process", log_denials=True
+    )
     a = attack[0]
     a.stop.set()
     a.thread.join(10.0)
@@ -245,6 +247,26 @@ def test_robot_five_cannot_speak_for_others_live(tmp_path, n):
     assert sorted(joins) == list(range(n))  # one join per robot, each by its own key
     assert res.extra["security"]["access_control"] is True
     assert res.extra["refused"]["rejected"] == {}  # no forged batch got as far as a check
+    # the router logged each refusal, by whom and where; nobody else was refused anything
+    router_log = [
+        json.loads(x) for x in (tmp_path / "logs" / "router.log").open() if x.startswith("{")
+    ]
+    denied = [r["fields"] for r in router_log if r["event"] == "access_denied"]
+    assert {d["user"] for d in denied} == {"robot-5"}, denied
+    refused_keys = {d["key"] for d in denied}
+    expected = {
+        P.gbp_key(run, 0, 3), P.state_key(run, 3), P.ctl_key(run, "stop"),
+        P.ctl_key(run, "iterate"), P.ctl_key(run, "links"), P.sense_key(run, 0),
+        P.alive_key(run, 3), P.fault_key(run), P.join_key(run, 3), P.join_key(run),
+        P.gbp_inbox(run, 3), P.sense_key(run, 3), P.state_wildcard(run), P.run_wildcard(run),
+    }  # fmt: skip
+    assert expected <= refused_keys, expected - refused_keys
+    assert P.sense_key(run, 5) not in refused_keys  # robot 5's own sensing: allowed
+    (total,) = [r["fields"]["refused"] for r in router_log if r["event"] == "access_denied_total"]
+    assert {(t["user"], t["key"]) for t in total} == {(d["user"], d["key"]) for d in denied}
+    # each attempt counted (the last ones may come after the router stopped)
+    counts = {t["key"]: t["count"] for t in total if t["action"] == "Put"}
+    assert counts[P.ctl_key(run, "stop")] >= a.tried["stop"] // 2 >= 1, (counts, a.tried)
     for f in (tmp_path / "logs").glob("agent-*.jsonl"):
         bad = [json.loads(line) for line in f.open() if '"bad_input"' in line]
         assert bad == [], (f, bad)  # nothing forged reached an agent
@@ -337,3 +359,45 @@ def test_router_refuses_unusable_files_by_name(tmp_path):
     with pytest.raises(ValueError, match="--users .*nope: no such file"):
         security_from_files(tmp_path / "nope", None, None)
     assert security_from_files(None, None, None) is None
+
+
+def test_denial_reader_keeps_attempts_and_skips_tables():
+    """Zenoh's trace lines (as the router writes them): a refused put, a key's table of
+    decisions (not attempts), a cached refusal naming only the session id, a refused
+    wildcard subscription, an egress refusal (routing, not an attempt), an allowed put."""
+    from coordinator.runtime.denials import Denial, Reader
+
+    zid = "f1e41f86777ad72c5086a711eb802759"
+    who = f"{zid} on Interface(lo)+Username(robot-5)+Transport(Tcp)+{zid}"
+    mod = "TRACE rx-1 ThreadId(09) zenoh::net::routing::interceptor::access_control:"
+    lines = [
+        f"{mod} {who} is unauthorized to Put (ingress) on swarm/r/ctl/stop",
+        f"{mod} ACL (ingress): caching permissions for `swarm/r/robot/3/sense` ...",
+        f"{mod} {who} is unauthorized to Put (ingress) on swarm/r/robot/3/sense",
+        f"{mod} {who} is unauthorized to Declare/Undeclare Subscriber (ingress) on swarm/r/x",
+        f"{mod} Using cached result: {zid} is unauthorized to Declare Subscriber (ingress) "
+        "on swarm/r/robot/3/sense",
+        f"{mod} {who} is unauthorized to Declare Subscriber (ingress) on swarm/r/**",
+        f"{mod} {who} is unauthorized to Put (egress) on swarm/r/robot/3/gbp/0",
+        f"{mod} {who} is authorized to Put (ingress) on swarm/r/robot/0/gbp/5",
+        "TRACE rx-1 ThreadId(09) zenoh::net::routing::interceptor: Msg intercepted!",
+    ]
+    r = Reader()
+    got = [d for d in (r.feed("\x1b[2m" + x + "\x1b[0m\n") for x in lines) if d is not None]
+    assert got == [
+        Denial("robot-5", "Put", "swarm/r/ctl/stop"),
+        Denial("robot-5", "Declare Subscriber", "swarm/r/robot/3/sense"),
+        Denial("robot-5", "Declare Subscriber", "swarm/r/**"),
+    ]
+
+
+def test_a_clean_run_is_refused_nothing(tmp_path):
+    """The rules are the run's own: with nobody attacking, the router refuses no message
+    any identity sends (the run's estimates are the in-process run's)."""
+    cfg = config(n=4, steps=3, iters=5)
+    run_emulator(cfg, tmp_path, run="clean", router="process", log_denials=True)
+    assert_same_estimates(run_gbp(cfg).estimates, tmp_path)
+    log = [json.loads(x) for x in (tmp_path / "logs" / "router.log").open() if x.startswith("{")]
+    assert [r for r in log if r["event"] == "access_denied"] == []
+    (total,) = [r["fields"]["refused"] for r in log if r["event"] == "access_denied_total"]
+    assert total == []

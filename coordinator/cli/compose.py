@@ -171,11 +171,6 @@ def check_settings(a: argparse.Namespace) -> Settings:
         )
     if not a.join_timeout > 0:
         raise options.ConfigError(f"--join-timeout: invalid value {a.join_timeout!r}")
-    if a.sites == 2 and not a.insecure:
-        raise options.ConfigError(
-            "--sites 2: the two-site files run without authentication as yet; add --insecure "
-            "(a trusted bench) to run them"
-        )
     schedule = options.load_faults(a, cfg)
     out = (a.out or options.default_out("compose")).resolve()
     run = run_name_of(out)
@@ -264,7 +259,7 @@ def cmd_compose_run(a: argparse.Namespace) -> int:
         start_view(a, client, console)
     faults_dir = prepare_out(s.out, a.faults if s.schedule else None)
     swarm = swarm_env(a, s.run, FAULTS_IN_CONTAINER if faults_dir else None)
-    secrets = None if a.insecure else make_secrets(s.run, a.robots)
+    secrets = None if a.insecure else make_secrets(s.run, a.robots, a.sites)
     if secrets is not None:
         console.print(
             f"credentials: {secrets.folder} (swarm fault: --credentials {secrets.operator})"

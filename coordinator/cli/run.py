@@ -51,6 +51,12 @@ def add(sub) -> argparse.ArgumentParser:  # noqa: ANN001
         "port may speak for any robot (a trusted bench only; README, Security)",
     )
     pr.add_argument(
+        "--log-denials",
+        action="store_true",
+        help="run the router as a process of its own that logs every message its access rules "
+        "refuse (logs/router.log; totals in results.json's refused.router)",
+    )
+    pr.add_argument(
         "--spawn",
         choices=["fork", "exec"],
         default=None,
@@ -134,6 +140,8 @@ def cmd_run(a: argparse.Namespace) -> int:
     console = Console()
     cfg = config_from_args(a, "gbp")
     check_rate(a)
+    if a.log_denials and a.insecure:
+        raise ConfigError("--log-denials: there are no access rules to refuse by with --insecure")
     cfg = dataclasses.replace(cfg, mode=a.mode, rate_hz=a.rate)
     faults = load_faults(a, cfg)
     out = a.out or default_out("run")
@@ -148,6 +156,8 @@ def cmd_run(a: argparse.Namespace) -> int:
             spawn=a.spawn,
             observer=observer,
             secure=not a.insecure,
+            router="process" if a.log_denials else "embedded",
+            log_denials=a.log_denials,
         )
     path = res.write(out)
     print_report(res, console)

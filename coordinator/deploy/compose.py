@@ -31,7 +31,8 @@ ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_IMAGE = "gbp-swarm:latest"
 COMPOSE_FILES = {1: "compose.yaml", 2: "compose.two-sites.yaml"}
 #: Authentication and access control over compose.yaml (coordinator/deploy/identities.py).
-SECURE_OVERRIDE = ROOT / "compose.secure.yaml"
+#: Authentication and access control for each file of COMPOSE_FILES (``--sites``).
+SECURE_OVERRIDES = {1: "compose.secure.yaml", 2: "compose.two-sites.secure.yaml"}
 #: Where the coordinator's container finds the run's schedule (``GBP_SWARM_FAULTS``, mounted).
 FAULTS_IN_CONTAINER = "/faults/schedule.yaml"
 #: What build-image.sh stamps the image with (of the files git knows: names and content).
@@ -337,7 +338,7 @@ class Project:
     def __post_init__(self) -> None:
         files = ["-f", str(self.file)]
         if self.secrets is not None:
-            files += ["-f", str(SECURE_OVERRIDE)]
+            files += ["-f", str(ROOT / SECURE_OVERRIDES[self.sites])]
         self.base = [*self.command, *files, "-p", self.name]
         # SWARM_* for the programs, GBP_SWARM_* for compose
         self.env = {k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}
@@ -431,6 +432,11 @@ class Project:
             "security": {
                 "authentication": "usrpwd" if self.secrets is not None else None,
                 "access_control": self.secrets is not None,
+                "tls": (
+                    "mutual, between the site routers"
+                    if self.secrets is not None and self.sites > 1
+                    else None
+                ),
                 "placement": read_placement(self.out / PLACEMENT),
             },
         }

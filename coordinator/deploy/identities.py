@@ -4,6 +4,9 @@
 folder outside every folder a container mounts, and splits it by who needs what::
 
     <secrets>/router/        users.txt, access.json   mounted read-only into the router
+    <secrets>/router_a/ ...  two sites: the same for each site's router, with the run's
+                             authority (ca.pem), its certificate and key, and (b) the
+                             identity it connects to router_a with
     <secrets>/coordinator/   coordinator.json         mounted read-only into the coordinator
     <secrets>/operator.json                           for ``swarm fault`` on this host
     <secrets>/robots/        robot-<i>.json           never mounted: handed to one container each
@@ -30,6 +33,7 @@ from typing import Any
 
 from agent import credentials as creds
 from agent.atomic import write_atomic
+from protocol.access import router_user
 
 #: Where an agent container finds its credentials (compose.secure.yaml's SWARM_CREDENTIALS).
 IN_CONTAINER = Path("/tmp/gbp-credentials/robot.json")
@@ -39,10 +43,18 @@ PLACEMENT = "placement.json"
 @dataclass(frozen=True)
 class ComposeSecrets:
     folder: Path
+    sites: int = 1
 
     @property
     def router(self) -> Path:
         return self.folder / "router"
+
+    def site_router(self, site: int) -> Path:
+        """The folder mounted into site ``site``'s router (``router`` with one site,
+        ``router_a``, ``router_b``, ... with several: compose's service names)."""
+        if self.sites == 1:
+            return self.router
+        return self.folder / router_user(site).replace("-", "_")
 
     @property
     def coordinator(self) -> Path:
@@ -59,20 +71,29 @@ class ComposeSecrets:
         shutil.rmtree(self.folder, ignore_errors=True)
 
 
-def make_secrets(run: str, n_robots: int) -> ComposeSecrets:
-    """Fresh credentials of a compose run of ``n_robots``, split as the module says."""
+def make_secrets(run: str, n_robots: int, sites: int = 1) -> ComposeSecrets:
+    """Fresh credentials of a compose run of ``n_robots`` over ``sites`` routers, split as
+    the module says."""
     root = Path(tempfile.mkdtemp(prefix=f"gbp-swarm-{run}-"))  # mode 700
-    rc = creds.make(root / "all", n_robots, run=run)
-    out = ComposeSecrets(root)
-    for sub in (out.router, out.coordinator, out.folder / "robots"):
+    rc = creds.make(root / "all", n_robots, run=run, sites=sites)
+    out = ComposeSecrets(root, sites)
+    routers = [out.site_router(k) for k in range(sites)]
+    for sub in (*routers, out.coordinator, out.folder / "robots"):
         sub.mkdir(mode=0o700)
-    shutil.move(rc.users_file, out.router / rc.users_file.name)
-    shutil.move(rc.access_file, out.router / rc.access_file.name)
+    for k, folder in enumerate(routers):
+        for f in (rc.users_file, rc.access_file):
+            shutil.copy2(f, folder / f.name)
+        if sites > 1:
+            tls = rc.tls(k)
+            for f in (tls.ca, tls.cert, tls.key):
+                shutil.copy2(f, folder / f.name)
+            if k > 0:  # it connects to router_a
+                shutil.copy2(rc.router(k), folder / rc.router(k).name)
     shutil.move(rc.coordinator, out.coordinator / rc.coordinator.name)
     shutil.move(rc.operator, out.operator)
     for i in range(n_robots):
         shutil.move(rc.robot(i), out.robot(i))
-    rc.folder.rmdir()
+    shutil.rmtree(rc.folder)
     return out
 
 

@@ -361,6 +361,7 @@ def run_emulator(
     router: str = "embedded",
     coordinator: str = "inproc",
     on_services: Callable[[Services], None] | None = None,
+    log_denials: bool = False,
 ) -> RunResult:
     """Run coordinator + N agent processes; returns the results (schema of ``swarm sim``).
 
@@ -370,8 +371,9 @@ def run_emulator(
     child, which needs ``router="process"``; restarted with ``--resume`` when a signal kills
     it; its files are in ``out_dir/<run>``, its results and estimates copied to
     ``out_dir``; no faults, no observer). ``on_services(services)`` is called once the
-    services and the agents are started. A router or coordinator of its own takes no
-    credentials yet: those two need ``secure=False``.
+    services and the agents are started. ``log_denials``: the router (a process of its
+    own, secure) logs what its access rules refuse (``--log-denials``) in
+    ``out_dir/logs/router.log``.
 
     ``belief_checks``: the agents check what they receive (the default; False only to
     measure what that costs, ``swarm-agent --no-belief-checks``).
@@ -389,6 +391,7 @@ def run_emulator(
     journal in ``out_dir/journal`` (default: when the schedule kills or restarts robots;
     without one a restarted agent rebuilds from the resent sensing alone). ``spawn``: how
     agents start (:func:`spawn_agent`; default :func:`spawn_method`'s)."""
+    from coordinator.runtime.denials import read_totals
     from coordinator.runtime.faults import FaultInjector, ProcessBackend
 
     spawn = spawn_method(spawn)
@@ -396,6 +399,8 @@ def run_emulator(
         raise ValueError(f"router {router!r} or coordinator {coordinator!r}: not a choice")
     if router == "embedded" and coordinator == "process":
         raise ValueError("coordinator='process' needs router='process'")
+    if log_denials and (router != "process" or not secure):
+        raise ValueError("log_denials: needs router='process' and secure=True")
     out_dir.mkdir(parents=True, exist_ok=True)
     run = run or f"r{os.getpid()}"
     port = free_port()
@@ -412,7 +417,11 @@ def run_emulator(
     services = Services(endpoint)
     if router == "process":
         services.router = ServiceProcess(
-            "router", endpoint, (), out_dir / "logs" / "router.log", credentials=run_creds
+            "router",
+            endpoint,
+            ("--log-denials",) if log_denials else (),
+            out_dir / "logs" / "router.log",
+            credentials=run_creds,
         )
         services.router.start().wait_ready()
     if services.router is not None:
@@ -459,13 +468,16 @@ def run_emulator(
         res.extra["security"] = security_record(run_creds)
         res.extra["agent_max_rss_mb"] = agent_peak_memory(out_dir / "logs")
         res.extra["refused"] = agent_refusals(out_dir / "logs")
-        return res
     finally:
         stop_all(procs)
         coord.close()
         session.close()
         if services.router is not None:
             services.router.stop()
+    if log_denials and services.router is not None:
+        # the router's totals, logged as it stopped (access_denied events: its log)
+        res.extra["refused"]["router"] = read_totals(services.router.log_path)
+    return res
 
 
 def _config_file(cfg: RunConfig, path: Path) -> Path:
