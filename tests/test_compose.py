@@ -193,14 +193,18 @@ def crash(project: str, service: str, marker: str) -> str:
     )  # fmt: skip
     code = (
         "import os,signal\n"
+        "pids = []\n"
         "for p in os.listdir('/proc'):\n"
         "    if p.isdigit() and int(p) not in (1, os.getpid()):\n"
         "        try: cmd = open(f'/proc/{p}/cmdline','rb').read()\n"
         "        except OSError: continue\n"
-        f"        if {marker.encode()!r} in cmd: os.kill(int(p), signal.SIGKILL); print(p)\n"
+        f"        if {marker.encode()!r} in cmd: pids.append(int(p))\n"
+        "print(*pids, flush=True)\n"
+        "for p in pids: os.kill(p, signal.SIGKILL)\n"
     )
     r = c.exec_run(["python", "-c", code])
-    assert r.exit_code == 0 and r.output.strip(), r.output
+    # the container ends with its program, and this exec with it (137) if it is not done
+    assert r.exit_code in (0, 137) and r.output.strip(), (r.exit_code, r.output)
     return c.name
 
 
