@@ -82,6 +82,7 @@ class LinkView:
     loss: float = 0.0
     seed: int = 0
     impair: dict[int, tuple[float, float, float]] = field(default_factory=dict)  # loss, ms, ms
+    path: dict[int, float] = field(default_factory=dict)  # peer -> its link's path loss
 
     @classmethod
     def from_msg(cls, msg: P.LinkState, me: int | None) -> LinkView:
@@ -92,9 +93,13 @@ class LinkView:
             loss=msg.loss,
             seed=msg.seed,
             impair={i.robot: (i.loss, i.delay_ms, i.jitter_ms) for i in msg.impair},
+            path=msg.path_loss(me) if me is not None else {},
         )
 
     def delivered(self, me: int, peer: int, step: int, it: int) -> bool:
+        """Whether this robot's batch to ``peer`` after iteration ``it`` of ``step`` goes
+        out: as :func:`coordinator.world.channel.combined_loss` and ``delivered`` decide it
+        (the same formula, the same draws)."""
         if not self.unlimited and peer not in self.up:
             return False
         p = self.loss
@@ -104,6 +109,8 @@ class LinkView:
                     self.loss, self.impair.get(me, (0.0,))[0], self.impair.get(peer, (0.0,))[0]
                 )
             )
+        if self.path:
+            p = 1.0 - (1.0 - p) * (1.0 - self.path.get(peer, 0.0))
         return p <= 0.0 or _uniform(self.seed, LOSS_TAG, me, peer, step, it) >= p
 
     def delay_s(self, me: int, peer: int, step: int, it: int) -> float:

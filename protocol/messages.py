@@ -298,10 +298,19 @@ def _unique(ids: list[int], what: str) -> None:
 
 
 class Reach(WireModel):
-    """Robot ``robot`` can send to ``peers`` this step."""
+    """Robot ``robot`` can send to ``peers`` this step; ``loss`` (with a path-loss model,
+    one per peer) the probability that the channel loses a batch on that link for its
+    distance, on top of the other losses."""
 
     robot: NonNeg
     peers: list[NonNeg] = Field(default_factory=list)
+    loss: list[Annotated[Float, Field(ge=0.0, le=1.0)]] | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> Reach:
+        if self.loss is not None and len(self.loss) != len(self.peers):
+            raise ValueError(f"loss has {len(self.loss)} entries for {len(self.peers)} peers")
+        return self
 
 
 class Iterate(MessageBase):
@@ -667,6 +676,13 @@ class LinkState(MessageBase):
         if self.up is None:
             return None
         return next((set(r.peers) for r in self.up if r.robot == robot), set())
+
+    def path_loss(self, robot: int) -> dict[int, float]:
+        """The path loss of each of ``robot``'s links (empty without a path-loss model)."""
+        for r in self.up or ():
+            if r.robot == robot and r.loss is not None:
+                return dict(zip(r.peers, r.loss, strict=True))
+        return {}
 
     @model_validator(mode="after")
     def _check(self) -> LinkState:

@@ -19,7 +19,7 @@ from agent.gbp.settings import GBPSettings
 from agent.measurements import MODELS
 from agent.window import WINDOW_PRIORS
 from coordinator.runs.config import RunConfig
-from coordinator.world.channel import ChannelConfig
+from coordinator.world.channel import ChannelConfig, PathLoss
 from coordinator.world.simulated import WorldConfig
 
 
@@ -78,6 +78,15 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         type=float,
         default=0.0,
         help="probability that a batch between two robots is lost [fraction 0..1: 0.3 is 30 %%]",
+    )
+    p.add_argument(
+        "--path-loss",
+        type=str,
+        default=None,
+        metavar="n=3,sigma=4,margin=20,d0=1",
+        help="loss that rises with distance: log-distance path loss with exponent n, "
+        "shadowing sigma [dB], link margin [dB] at d0 [m]; half the batches are lost at "
+        "d0 10^(margin/(10 n)) (default: none; README, channel model)",
     )
     p.add_argument(
         "--partitions",
@@ -294,6 +303,13 @@ def config_from_args(a: argparse.Namespace, solver: str = "gbp") -> RunConfig:
             where = source(name, name[2:].replace("-", "_"), value, env)
             raise ConfigError(f"{where}: invalid value {value!r}")
     check_loss("--comm-loss", "comm_loss", a.comm_loss, env)
+    path_loss = None
+    if a.path_loss is not None:
+        try:
+            path_loss = PathLoss.parse(a.path_loss)
+        except ValueError as e:
+            where = source("--path-loss", "path_loss", a.path_loss, env)
+            raise ConfigError(f"{where}: {e}") from None
     parts = parse_partitions(a.partitions)
     for g in parts:
         for r in g:
@@ -314,7 +330,11 @@ def config_from_args(a: argparse.Namespace, solver: str = "gbp") -> RunConfig:
         ),
         gbp=gbp,
         channel=ChannelConfig(
-            comm_range=a.comm_range, loss=a.comm_loss, partitions=parts, seed=a.seed
+            comm_range=a.comm_range,
+            loss=a.comm_loss,
+            partitions=parts,
+            seed=a.seed,
+            path_loss=path_loss,
         ),
         solver=solver,
     )

@@ -21,8 +21,10 @@ class RunConfig:
     rate_hz: float = 20.0  # emulator async mode: iterations per second per robot
 
     def to_dict(self) -> dict[str, Any]:
+        """The settings as ``results.json`` records them (``path_loss`` only when set, as
+        its ``--path-loss`` spec: the records of runs without it stay as they were)."""
         w = self.world
-        return {
+        out = {
             "robots": w.robots,
             "steps": w.steps,
             "seed": w.seed,
@@ -38,3 +40,6 @@ class RunConfig:
             "comm_loss": self.channel.loss,
             "partitions": [list(p) for p in self.channel.partitions],
         }
+        if self.channel.path_loss is not None:
+            out["path_loss"] = self.channel.path_loss.spec()
+        return out

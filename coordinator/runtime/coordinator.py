@@ -48,7 +48,6 @@ import zenoh
 import protocol as P
 from agent.jsonlog import JsonLog
 from agent.linkwatch import SETTLE_S, RouterWatch
-from agent.transport import link_loss
 from coordinator.runs import schedule as S
 from coordinator.runs.config import RunConfig
 from coordinator.runs.metrics import metrics, pose_rmse
@@ -56,7 +55,7 @@ from coordinator.runs.observe import IterationView, Observer, StepView
 from coordinator.runs.result import RunResult
 from coordinator.runtime import journal as J
 from coordinator.runtime.faults import FaultError, FaultInjector
-from coordinator.world.channel import Channel, delivered
+from coordinator.world.channel import Channel, combined_loss, delivered
 from coordinator.world.scenario import Estimates, Scenario, dead_reckoning
 from coordinator.world.simulated import World
 
@@ -842,15 +841,13 @@ class Coordinator:
         cfg, channel = self.cfg, self.channel
         parts, robot_loss, impair = self.faults.channel(t)
         channel.update(self.world.positions(), partitions=parts, robot_loss=np.array(robot_loss))
-        unlimited = cfg.channel.comm_range is None and not cfg.channel.partitions and parts is None
-        up = (
-            None
-            if unlimited
-            else [
-                P.Reach(robot=s, peers=[int(r) for r in np.flatnonzero(channel.up[s]) if r != s])
-                for s in range(self.n)
-            ]
+        unlimited = (
+            cfg.channel.comm_range is None
+            and not cfg.channel.partitions
+            and parts is None
+            and cfg.channel.path_loss is None
         )
+        up = None if unlimited else [self._reach(s) for s in range(self.n)]
         groups = [list(g) for g in (parts if parts is not None else cfg.channel.partitions)]
         self._last_links = P.LinkState(
             step=t,
@@ -865,6 +862,13 @@ class Coordinator:
         )
         if not replay:
             self._put(P.ctl_key(self.run, "links"), self._last_links)
+
+    def _reach(self, s: int) -> P.Reach:
+        """Whom robot ``s`` reaches this step, with each link's path loss if there is one."""
+        peers = np.array([r for r in np.flatnonzero(self.channel.up[s]) if r != s], np.int64)
+        return P.Reach(
+            robot=s, peers=[int(r) for r in peers], loss=self.channel.reach_loss(s, peers)
+        )
 
     def _record(self, rep: P.StateReport) -> None:
         """Count a robot's report (in lockstep once: a report sent again, or one of an
@@ -1068,9 +1072,7 @@ class Coordinator:
             if len(snd) == 0:
                 out[r] = []
                 continue
-            loss = cfg.channel.loss
-            if robot_loss is not None and np.any(robot_loss > 0):
-                loss = link_loss(cfg.channel.loss, robot_loss[snd], robot_loss[r])
+            loss = combined_loss(cfg.channel.loss, robot_loss, self.channel.path, snd, r)
             ok = delivered(up, loss, cfg.channel.seed, snd, r, t, k)
             out[r] = [int(s) for s in snd[ok]]
         return out
