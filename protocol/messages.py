@@ -298,9 +298,9 @@ def _unique(ids: list[int], what: str) -> None:
 
 
 class Reach(WireModel):
-    """Robot ``robot`` can send to ``peers`` this step; ``loss`` (with a path-loss model,
-    one per peer) the probability that the channel loses a batch on that link for its
-    distance, on top of the other losses."""
+    """Robot ``robot`` can send to ``peers`` this step; ``loss`` (one per peer, with a
+    path-loss model or faults on single links) the probability that the channel loses a
+    batch on that link, one direction, on top of the other losses."""
 
     robot: NonNeg
     peers: list[NonNeg] = Field(default_factory=list)
@@ -678,7 +678,7 @@ class LinkState(MessageBase):
         return next((set(r.peers) for r in self.up if r.robot == robot), set())
 
     def path_loss(self, robot: int) -> dict[int, float]:
-        """The path loss of each of ``robot``'s links (empty without a path-loss model)."""
+        """The own loss of each of ``robot``'s links (empty without one: :class:`Reach`)."""
         for r in self.up or ():
             if r.robot == robot and r.loss is not None:
                 return dict(zip(r.peers, r.loss, strict=True))

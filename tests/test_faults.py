@@ -142,13 +142,78 @@ def test_channel_state_by_step() -> None:
         8,
     )
     inj = FaultInjector(fs, 4)
-    assert inj.channel(1) == (None, [0.0] * 4, {})
-    parts, loss, imp = inj.channel(3)
-    assert parts is None and loss == [0.5, 0.75, 0.5, 0.5]
+    assert inj.channel(1) == (None, [0.0] * 4, {}, None)
+    parts, loss, imp, links = inj.channel(3)
+    assert parts is None and loss == [0.5, 0.75, 0.5, 0.5] and links is None
     assert imp[2] == (0.5, 30.0, 5.0)  # no kernel delay without a backend: emulated
-    parts, loss, _ = inj.channel(4)
+    parts, loss, _, _ = inj.channel(4)
     assert parts == ((0, 1), (2, 3)) and loss == [0.5] * 4  # kernel-only loss is not here
-    assert inj.channel(6) == (None, [0.0] * 4, {})
+    assert inj.channel(6) == (None, [0.0] * 4, {}, None)
+
+
+def test_a_loss_on_some_links_one_direction() -> None:
+    """``from:``/``to:``: the links from those robots to those, one direction, combined
+    with each other independently; nothing on the robots' other links."""
+    fs = parse_schedule(
+        [
+            {"at": 2, "for": 2, "loss": 0.5, "from": [0], "to": [3]},
+            {"at": 3, "for": 1, "loss": 0.2, "from": [0, 1], "to": "all"},
+        ],
+        4,
+        8,
+    )
+    assert fs[0].describe() | {} == {
+        "id": "faults[0]", "fault": "loss", "robots": [], "loss": 0.5, "layer": "channel",
+        "from": [0], "to": [3],
+    }  # fmt: skip
+    inj = FaultInjector(fs, 4)
+    _, loss, imp, links = inj.channel(2)
+    assert loss == [0.0] * 4 and imp == {}  # no robot-wide loss
+    want = np.zeros((4, 4))
+    want[0, 3] = 0.5
+    np.testing.assert_array_equal(links, want)
+    _, _, _, links = inj.channel(3)
+    want[0, 3] = 1 - 0.5 * 0.8
+    want[0, 1] = want[0, 2] = want[1, 0] = want[1, 2] = want[1, 3] = 0.2
+    np.testing.assert_allclose(links, want, rtol=1e-15)
+    assert inj.channel(4)[3] is None
+
+
+@pytest.mark.parametrize(
+    "entry, match",
+    [
+        ({"loss": 0.5, "from": [0]}, r"faults\[0\]\.to: missing"),
+        ({"loss": 0.5, "from": [0], "to": [1], "robots": [2]}, r"\.robots: not with from/to"),
+        ({"loss": 0.5, "from": [0], "to": [1], "layer": "kernel"}, r"\.layer: .*channel model"),
+        ({"loss": 0.5, "from": [9], "to": [1]}, r"faults\[0\]\.from: robot 9 does not exist"),
+        ({"delay": 20, "from": [0], "to": [1]}, r"\.from: not a field of delay"),
+    ],
+)
+def test_bad_link_losses_name_the_field(entry: dict, match: str) -> None:
+    bad([{"at": 1, **entry}], match)
+
+
+def test_a_link_loss_in_a_run_goes_one_way(tmp_path: Path) -> None:
+    """Every batch from robot 0 to robot 1 lost in steps 2-3, live: robot 0's transport
+    drops them (its counts toward 1), robot 1 still sends to 0, and nobody waits for a
+    batch that was not sent (no batch timeout)."""
+    sched = tmp_path / "f.yaml"
+    sched.write_text("faults:\n  - {at: 2, for: 2, loss: 1.0, from: [0], to: [1]}\n")
+    c = cfg(n=4, steps=4, iters=5)
+    faults = load_schedule(sched, 4, 4)
+    res = run_emulator(c, tmp_path / "out", faults=faults)
+    logs = tmp_path / "out" / "logs"
+    bye = {i: fields(events(logs / f"agent-{i:03d}.jsonl"), "bye")[0] for i in range(4)}
+    iters = 2 * 5  # steps 2 and 3
+    assert bye[0]["traffic"]["1"]["dropped_batches"] == iters
+    assert bye[1]["traffic"]["0"]["dropped_batches"] == 0
+    assert bye[0]["traffic"]["2"]["dropped_batches"] == 0
+    for i in range(4):
+        assert fields(events(logs / f"agent-{i:03d}.jsonl"), "batch_timeout") == []
+    (w,) = res.to_json()["faults"]
+    assert w["how"] == {
+        "channel": "transport drops GBP batches on those links (LinkState.up[].loss)"
+    }
 
 
 def test_agent_and_coordinator_agree_on_impaired_links() -> None:

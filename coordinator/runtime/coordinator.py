@@ -839,13 +839,18 @@ class Coordinator:
         """``Links(t)``: the channel of step t (faults included), published (``replay``:
         not published)."""
         cfg, channel = self.cfg, self.channel
-        parts, robot_loss, impair = self.faults.channel(t)
-        channel.update(self.world.positions(), partitions=parts, robot_loss=np.array(robot_loss))
+        parts, robot_loss, impair, link_loss = self.faults.channel(t)
+        channel.update(
+            self.world.positions(),
+            partitions=parts,
+            robot_loss=np.array(robot_loss),
+            link_loss=link_loss,
+        )
         unlimited = (
             cfg.channel.comm_range is None
             and not cfg.channel.partitions
             and parts is None
-            and cfg.channel.path_loss is None
+            and channel.path is None
         )
         up = None if unlimited else [self._reach(s) for s in range(self.n)]
         groups = [list(g) for g in (parts if parts is not None else cfg.channel.partitions)]

@@ -146,16 +146,19 @@ class Channel:
     up: np.ndarray = field(default_factory=lambda: np.ones((0, 0), bool))
     ever_up: np.ndarray | None = None
     robot_loss: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) impairments
-    path: np.ndarray | None = None  # (N, N) the path loss of each link this step, or None
+    #: (N, N) each link's own loss this step (path loss, and faults on some links), or None
+    path: np.ndarray | None = None
 
     def update(
         self,
         positions: np.ndarray,
         partitions: tuple[tuple[int, ...], ...] | None = None,
         robot_loss: np.ndarray | None = None,
+        link_loss: np.ndarray | None = None,
     ) -> None:
         """The link state of a new step; ``partitions`` (a fault) replace the configured
-        ones, ``robot_loss`` (N,) are the per-robot loss faults (default none)."""
+        ones, ``robot_loss`` (N,) are the per-robot loss faults and ``link_loss`` (N, N)
+        those of single links, one direction each (default none)."""
         parts = self.cfg.partitions if partitions is None else partitions
         self.up = adjacency(positions, self.cfg.comm_range, parts)
         self.ever_up = self.up.copy() if self.ever_up is None else (self.ever_up | self.up)
@@ -165,6 +168,9 @@ class Channel:
         if self.cfg.path_loss is not None:
             self.path = self.cfg.path_loss.loss(distances(positions))
             np.fill_diagonal(self.path, 0.0)
+        if link_loss is not None:
+            own = np.asarray(link_loss, dtype=np.float64)
+            self.path = own if self.path is None else 1.0 - (1.0 - self.path) * (1.0 - own)
 
     def loss_of(self, snd: np.ndarray, rcv: np.ndarray) -> np.ndarray | float:
         """Drop probability of each link (the configured loss when nothing is impaired and
@@ -172,8 +178,8 @@ class Channel:
         return combined_loss(self.cfg.loss, self.robot_loss, self.path, snd, rcv)
 
     def reach_loss(self, s: int, peers: np.ndarray) -> list[float] | None:
-        """The path loss of ``s``'s links to ``peers`` (what its ``Reach`` carries), None
-        without path loss."""
+        """The own loss of ``s``'s links to ``peers`` (what its ``Reach`` carries), None
+        without path loss or faults on single links."""
         if self.path is None:
             return None
         return [float(x) for x in self.path[s, peers]]

@@ -10,6 +10,8 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+import numpy as np
+
 from coordinator.runtime.faults.backends import FaultBackend, NoBackend
 from coordinator.runtime.faults.schedule import Fault, check_schedule, parse_fault
 
@@ -43,6 +45,22 @@ class Impairments:
         self.keep = [1.0] * n
         self.delay = [0.0] * n
         self.jitter = [0.0] * n
+        self.link_keep: np.ndarray | None = None  # (N, N) of the links from: to: name
+
+    def lose_links(self, frm: tuple[int, ...], to: tuple[int, ...], fraction: float) -> None:
+        """Lose ``fraction`` of the batches from each robot of ``frm`` to each of ``to``."""
+        if self.link_keep is None:
+            self.link_keep = np.ones((self.n, self.n))
+        for s in frm:
+            for r in to:
+                if s != r:
+                    self.link_keep[s, r] *= 1.0 - fraction
+
+    def link_loss(self) -> np.ndarray | None:
+        """(N, N) the loss of each link the faults name by from:/to:, None if none does."""
+        if self.link_keep is None:
+            return None
+        return np.where(self.link_keep == 1.0, 0.0, 1.0 - self.link_keep)
 
     def lose(self, robots: tuple[int, ...], fraction: float) -> None:
         for r in robots:
@@ -138,13 +156,16 @@ class FaultInjector:
                 getattr(f.action, layer)(f, imp, self.caps)
         return imp
 
-    def channel(self, t: int) -> tuple[Groups | None, list[float], dict[int, Link]]:
+    def channel(
+        self, t: int
+    ) -> tuple[Groups | None, list[float], dict[int, Link], np.ndarray | None]:
         """For step ``t``: the partition groups (None: the configured ones), the per-robot
-        channel loss (N,), and the channel-layer impairments of the robots that have any,
-        for ``LinkState.impair``."""
+        channel loss (N,), the channel-layer impairments of the robots that have any (for
+        ``LinkState.impair``), and the loss of the links faults name by from:/to: ((N, N),
+        None if none does)."""
         imp = self._impairments(t, "channel")
         some = {r: v for r, v in imp.by_robot().items() if v != NO_IMPAIRMENT}
-        return imp.groups, imp.loss(), some
+        return imp.groups, imp.loss(), some, imp.link_loss()
 
     # -------------------------------------------------------------- step boundaries
     def begin_step(self, t: int, hooks: Hooks) -> None:

@@ -117,20 +117,58 @@ class Impairment(FaultKind):
 
 
 class Loss(Impairment):
-    """``loss: P``: the fraction (0..1) of the robots' packets lost."""
+    """``loss: P``: the fraction (0..1) of the robots' packets lost. With ``from:`` and
+    ``to:`` (robot lists) only the batches from those robots to those, one direction (one
+    link: ``from: [0], to: [3]``), in the channel model only: every byte goes through the
+    router, so the kernel of a robot cannot tell one link from another."""
 
     name = "loss"
-    extra = ("layer",)
+    extra = ("layer", "from", "to")
     on_channel_how = "transport drops GBP batches (LinkState.impair)"
+    on_links_how = "transport drops GBP batches on those links (LinkState.up[].loss)"
 
     def parse_value(self, entry: dict[str, Any], where: str) -> dict[str, Any]:
         return {"loss": fraction(entry["loss"], f"{where}.loss")}
 
+    def parse(self, entry: dict[str, Any], where: str, n: int) -> dict[str, Any]:
+        if "from" not in entry and "to" not in entry:
+            return super().parse(entry, where, n)
+        for k in ("from", "to"):
+            if k not in entry:
+                other = "to" if k == "from" else "from"
+                raise FaultError(f"{where}.{k}: missing ({other}: needs it: the links' ends)")
+        if "robots" in entry:
+            raise FaultError(
+                f"{where}.robots: not with from/to (value {entry['robots']!r}; from/to name "
+                "the links)"
+            )
+        if entry.get("layer", "channel") != "channel":
+            raise FaultError(
+                f"{where}.layer: a loss on some links is made in the channel model only, "
+                f"got {entry['layer']!r} (the kernel sees every batch go to the router)"
+            )
+        kw = self.parse_value(entry, where)
+        kw["frm"] = robot_list(entry["from"], f"{where}.from", n)
+        kw["to"] = robot_list(entry["to"], f"{where}.to", n)
+        kw["layer"] = "channel"
+        return kw
+
     def describe(self, f: Fault) -> dict[str, Any]:
-        return {"loss": f.loss, "layer": f.layer}
+        d: dict[str, Any] = {"loss": f.loss, "layer": f.layer}
+        if f.frm:
+            d |= {"from": list(f.frm), "to": list(f.to)}
+        return d
 
     def add(self, f: Fault, imp: Impairments) -> None:
-        imp.lose(f.robots, f.loss)
+        if f.frm:
+            imp.lose_links(f.frm, f.to, f.loss)
+        else:
+            imp.lose(f.robots, f.loss)
+
+    def how(self, f: Fault, caps: Caps, backend: str) -> dict[str, str]:
+        if f.frm:
+            return {"channel": self.on_links_how}
+        return super().how(f, caps, backend)
 
 
 class Delay(Impairment):

@@ -24,6 +24,8 @@ class Fault:
     start: int
     end: int | None
     robots: tuple[int, ...] = ()
+    frm: tuple[int, ...] = ()  # a loss on the links from these robots (from:) ...
+    to: tuple[int, ...] = ()  # ... to these (to:); both empty: every link of robots
     loss: float = 0.0  # fraction
     delay_ms: float = 0.0
     jitter_ms: float = 0.0
