@@ -41,8 +41,33 @@ LOSS_TAG = 0x10551  # the channel model's tag (coordinator.world.channel uses th
 DELAY_TAG = 0xDE1A7  # per-batch jitter draws
 
 
+BURST_TAG = 0xB0757  # the draws of the bursty-loss chains' states
+
+
 def _uniform(*parts: int) -> float:
     return float(uniform(*parts))
+
+
+def burst_bad(seed: int, snd, rcv, step: int, iters: int, burst: P.Burst) -> np.ndarray:
+    """Whether each link ``snd -> rcv`` (arrays of one shape S) is in its bad state at
+    iterations 0..``iters``-1 of ``step``: (*S, iters) bool. A pure function of the seed,
+    the link and the step (the chain starts afresh every step, from its stationary share),
+    so the coordinator and the sender decide the same at any iteration."""
+    snd, rcv = np.asarray(snd, dtype=np.int64), np.asarray(rcv, dtype=np.int64)
+    k = np.arange(iters, dtype=np.int64)
+    u = uniform(seed, BURST_TAG, snd[..., None], rcv[..., None], step, k)
+    bad = np.empty(u.shape, bool)
+    bad[..., 0] = u[..., 0] < burst.bad_share
+    for i in range(1, iters):
+        prev = bad[..., i - 1]
+        bad[..., i] = np.where(prev, u[..., i] >= burst.to_good, u[..., i] < burst.to_bad)
+    return bad
+
+
+def burst_loss(p, bad: np.ndarray, burst: P.Burst):
+    """``p`` with a burst's loss on top: ``1 - (1 - p)(1 - h)``, h its state's loss."""
+    h = np.where(bad, burst.loss_bad, burst.loss_good)
+    return 1.0 - (1.0 - p) * (1.0 - h)
 
 
 def link_loss(loss: float, loss_s, loss_r):
@@ -83,6 +108,7 @@ class LinkView:
     seed: int = 0
     impair: dict[int, tuple[float, float, float]] = field(default_factory=dict)  # loss, ms, ms
     path: dict[int, float] = field(default_factory=dict)  # peer -> its link's path loss
+    bursts: list[P.Burst] = field(default_factory=list)  # bursty loss on some links
 
     @classmethod
     def from_msg(cls, msg: P.LinkState, me: int | None) -> LinkView:
@@ -94,6 +120,7 @@ class LinkView:
             seed=msg.seed,
             impair={i.robot: (i.loss, i.delay_ms, i.jitter_ms) for i in msg.impair},
             path=msg.path_loss(me) if me is not None else {},
+            bursts=[b for b in msg.bursts if me in b.senders] if me is not None else [],
         )
 
     def delivered(self, me: int, peer: int, step: int, it: int) -> bool:
@@ -111,6 +138,10 @@ class LinkView:
             )
         if self.path:
             p = 1.0 - (1.0 - p) * (1.0 - self.path.get(peer, 0.0))
+        for b in self.bursts:
+            if peer in b.receivers and peer != me:
+                bad = burst_bad(self.seed, me, peer, step, it + 1, b)[-1]
+                p = float(burst_loss(p, bad, b))
         return p <= 0.0 or _uniform(self.seed, LOSS_TAG, me, peer, step, it) >= p
 
     def delay_s(self, me: int, peer: int, step: int, it: int) -> float:

@@ -31,6 +31,7 @@ from protocol.keys import (
 )
 from protocol.messages import (
     MESSAGE_TYPES,
+    Burst,
     Bye,
     FaultReply,
     FaultRequest,
@@ -66,6 +67,7 @@ __all__ = [
     "Bye",
     "FaultReply",
     "FaultRequest",
+    "Burst",
     "Impairment",
     "Reach",
     "GbpBatch",

@@ -648,6 +648,23 @@ class Impairment(WireModel):
     jitter_ms: Annotated[Float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
 
 
+class Burst(WireModel):
+    """Bursty loss (Gilbert-Elliott) on the links from ``senders`` to ``receivers`` this
+    step: each link is in a good or a bad state, and loses a batch with probability
+    ``loss_good`` or ``loss_bad`` on top of its other losses. A link starts a step in the
+    bad state with probability ``bad_share`` (the chain's stationary share) and after each
+    iteration goes from good to bad with probability ``to_bad``, from bad to good with
+    ``to_good`` (a mean burst of ``1 / to_good`` iterations)."""
+
+    senders: list[NonNeg]
+    receivers: list[NonNeg]
+    loss_good: Annotated[Float, Field(ge=0.0, le=1.0)] = 0.0
+    loss_bad: Annotated[Float, Field(ge=0.0, le=1.0)] = 1.0
+    to_bad: Annotated[Float, Field(ge=0.0, le=1.0)]
+    to_good: Annotated[Float, Field(gt=0.0, le=1.0)]
+    bad_share: Annotated[Float, Field(ge=0.0, le=1.0)]
+
+
 class LinkState(MessageBase):
     """Coordinator to everyone (``ctl/links``): the channel model from ``step`` on.
 
@@ -670,6 +687,7 @@ class LinkState(MessageBase):
     partitions: list[list[NonNeg]] = Field(default_factory=list)
     seed: Seed = 0
     impair: list[Impairment] = Field(default_factory=list)
+    bursts: list[Burst] = Field(default_factory=list)
 
     def reachable(self, robot: int) -> set[int] | None:
         """Peers ``robot`` can reach, or None when every link is up."""

@@ -41,9 +41,12 @@ def bad(doc, match: str) -> None:
 
 def test_schedule_parses_every_kind() -> None:
     fs = load_schedule(Path(__file__).parents[1] / "faults" / "example.yaml", N, STEPS)
-    assert [f.kind for f in fs] == ["loss", "delay", "partition", "pause", "kill", "restart"]
-    loss, delay, part, pause, kill, restart = fs
+    kinds = ["loss", "loss", "burst", "delay", "partition", "pause", "kill", "restart"]
+    assert [f.kind for f in fs] == kinds
+    loss, link, burst, delay, part, pause, kill, restart = fs
     assert (loss.start, loss.end, loss.loss, loss.robots) == (2, 5, 0.3, (0, 1, 2))
+    assert (link.frm, link.to, link.loss, link.layer) == ((5,), (6, 7), 0.8, "channel")
+    assert (burst.burst, burst.bad_share, burst.frm, burst.to) == (4.0, 0.25, (7,), tuple(range(N)))
     assert (delay.delay_ms, delay.jitter_ms) == (40.0, 10.0)
     assert part.groups == ((0, 1, 2, 3), (4, 5, 6, 7))
     assert (pause.start, pause.end, pause.robots) == (6, 8, (6,))
@@ -142,13 +145,13 @@ def test_channel_state_by_step() -> None:
         8,
     )
     inj = FaultInjector(fs, 4)
-    assert inj.channel(1) == (None, [0.0] * 4, {}, None)
-    parts, loss, imp, links = inj.channel(3)
+    assert inj.channel(1) == (None, [0.0] * 4, {}, None, [])
+    parts, loss, imp, links, _ = inj.channel(3)
     assert parts is None and loss == [0.5, 0.75, 0.5, 0.5] and links is None
     assert imp[2] == (0.5, 30.0, 5.0)  # no kernel delay without a backend: emulated
-    parts, loss, _, _ = inj.channel(4)
+    parts, loss, _, _, _ = inj.channel(4)
     assert parts == ((0, 1), (2, 3)) and loss == [0.5] * 4  # kernel-only loss is not here
-    assert inj.channel(6) == (None, [0.0] * 4, {}, None)
+    assert inj.channel(6) == (None, [0.0] * 4, {}, None, [])
 
 
 def test_a_loss_on_some_links_one_direction() -> None:
@@ -167,12 +170,12 @@ def test_a_loss_on_some_links_one_direction() -> None:
         "from": [0], "to": [3],
     }  # fmt: skip
     inj = FaultInjector(fs, 4)
-    _, loss, imp, links = inj.channel(2)
+    _, loss, imp, links, _ = inj.channel(2)
     assert loss == [0.0] * 4 and imp == {}  # no robot-wide loss
     want = np.zeros((4, 4))
     want[0, 3] = 0.5
     np.testing.assert_array_equal(links, want)
-    _, _, _, links = inj.channel(3)
+    _, _, _, links, _ = inj.channel(3)
     want[0, 3] = 1 - 0.5 * 0.8
     want[0, 1] = want[0, 2] = want[1, 0] = want[1, 2] = want[1, 3] = 0.2
     np.testing.assert_allclose(links, want, rtol=1e-15)
@@ -515,3 +518,99 @@ def test_swarm_fault_by_hand(tmp_path: Path) -> None:
     assert restart["applied_step"] == kill["lifted_step"] >= kill["applied_step"] + 2
     assert [r["robot"] for r in res["rejoined"]] == [3]
     assert set(res["per_robot_final"]) == {"0", "1", "2", "3"}
+
+
+# ----------------------------------------------------------------------------- bursty loss
+
+
+def test_bursts_have_the_share_length_and_loss_they_are_given() -> None:
+    """One link's Gilbert-Elliott chain over 200,000 iterations: the share of bad
+    iterations, the mean length of a burst and the share of batches lost are the chain's
+    (bad_share, burst, (1 - s) loss_good + s loss_bad) within a few per cent."""
+    from agent.transport import burst_bad, burst_loss
+
+    (f,) = parse_schedule(
+        [{"at": 1, "burst": 5, "bad_share": 0.2, "loss_bad": 0.9, "loss_good": 0.05}], 2, 4
+    )
+    inj = FaultInjector([f], 2)
+    (b,) = inj.channel(1).bursts
+    assert b.to_good == pytest.approx(0.2) and b.to_bad == pytest.approx(0.05)
+    n = 200_000
+    bad = burst_bad(3, np.array([0]), np.array([1]), 1, n, b)[0]
+    assert bad.mean() == pytest.approx(0.2, abs=0.01)
+    starts = np.flatnonzero(bad[1:] & ~bad[:-1])
+    assert len(bad) and np.sum(bad) / max(len(starts), 1) == pytest.approx(5.0, rel=0.05)
+    p = burst_loss(0.0, bad, b)
+    lost = uniform(3, LOSS_TAG, 0, 1, 1, np.arange(n)) < p
+    assert lost.mean() == pytest.approx(0.8 * 0.05 + 0.2 * 0.9, abs=0.01)
+    # the losses come in bursts: a loss follows a loss far more often than on average
+    assert np.mean(lost[1:][lost[:-1]]) > 2 * lost.mean()
+    assert f.describe()["mean_loss"] == pytest.approx(0.22)
+
+
+@pytest.mark.parametrize(
+    "entry, match",
+    [
+        ({"burst": 0.5, "bad_share": 0.2}, r"\.burst: a mean burst length of at least 1"),
+        ({"burst": 4}, r"\.bad_share: missing"),
+        ({"burst": 1, "bad_share": 0.6}, r"\.bad_share: 0\.6 cannot go with bursts of 1"),
+        ({"burst": 4, "bad_share": 0.2, "loss_bad": 2}, r"\.loss_bad"),
+        ({"burst": 4, "bad_share": 0.2, "robots": [1]}, r"\.robots: not a field of burst"),
+    ],
+)
+def test_bad_bursts_name_the_field(entry: dict, match: str) -> None:
+    bad([{"at": 1, **entry}], match)
+
+
+def test_bursts_in_a_run_agree_with_the_coordinator(tmp_path: Path) -> None:
+    """Bursty loss from robots 0 and 1 to everyone in steps 2-3, live: their transports
+    drop batches in bursts, the others drop none, and no robot waits for a batch that was
+    not sent (the coordinator's expectations and the senders' drops agree)."""
+    sched = tmp_path / "f.yaml"
+    sched.write_text(
+        "faults:\n  - {at: 2, for: 2, burst: 3, bad_share: 0.4, loss_bad: 1.0, from: [0, 1]}\n"
+    )
+    c = cfg(n=4, steps=4, iters=8)
+    run_emulator(c, tmp_path / "out", faults=load_schedule(sched, 4, 4))
+    logs = tmp_path / "out" / "logs"
+    bye = {i: fields(events(logs / f"agent-{i:03d}.jsonl"), "bye")[0] for i in range(4)}
+    dropped = {
+        (i, int(p)): v["dropped_batches"] for i in range(4) for p, v in bye[i]["traffic"].items()
+    }
+    assert sum(v for (s, _), v in dropped.items() if s in (0, 1)) > 0
+    assert all(v == 0 for (s, _), v in dropped.items() if s in (2, 3))
+    assert all(v < 16 for v in dropped.values())  # 2 steps x 8 iterations: not all lost
+    for i in range(4):
+        assert fields(events(logs / f"agent-{i:03d}.jsonl"), "batch_timeout") == []
+
+
+def test_agent_and_coordinator_agree_on_bursts() -> None:
+    """The senders' transports and the coordinator's channel drop the same batches under
+    two overlapping bursts, a robot impairment and the channel's loss, at every link and
+    iteration of a step."""
+    from coordinator.world.channel import combined_loss, delivered, with_bursts
+
+    n, seed, t = 5, 9, 4
+    fs = parse_schedule(
+        [
+            {"at": 1, "burst": 3, "bad_share": 0.3, "loss_bad": 0.9, "from": [0, 1]},
+            {"at": 1, "burst": 2, "bad_share": 0.5, "loss_good": 0.1, "to": [2, 3, 4]},
+        ],
+        n,
+        8,
+    )
+    bursts = FaultInjector(fs, n).channel(1).bursts
+    rl = np.array([0.0, 0.2, 0.0, 0.0, 0.0])
+    ls = P.LinkState(step=t, loss=0.1, seed=seed, bursts=bursts,
+                     impair=[P.Impairment(robot=1, loss=0.2)])  # fmt: skip
+    up = np.ones((n, n), bool)
+    agree = drops = 0
+    for k in range(12):
+        for r in range(n):
+            snd = np.array([s for s in range(n) if s != r])
+            loss = with_bursts(combined_loss(0.1, rl, None, snd, r), bursts, seed, snd, r, t, k)
+            want = delivered(up, loss, seed, snd, r, t, k)
+            got = [LinkView.from_msg(ls, int(s)).delivered(int(s), r, t, k) for s in snd]
+            agree += int(np.array_equal(want, got))
+            drops += int((~want).sum())
+    assert agree == 12 * n and drops > 0

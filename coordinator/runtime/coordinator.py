@@ -55,7 +55,7 @@ from coordinator.runs.observe import IterationView, Observer, StepView
 from coordinator.runs.result import RunResult
 from coordinator.runtime import journal as J
 from coordinator.runtime.faults import FaultError, FaultInjector
-from coordinator.world.channel import Channel, combined_loss, delivered
+from coordinator.world.channel import Channel, combined_loss, delivered, with_bursts
 from coordinator.world.scenario import Estimates, Scenario, dead_reckoning
 from coordinator.world.simulated import World
 
@@ -188,6 +188,7 @@ class Coordinator:
         self._dropped_logged = 0
         self._iter_s = 0.0  # how long an iteration's reports take (moving average)
         self._last_links: P.LinkState | None = None
+        self._bursts: list[P.Burst] = []  # this step's bursty losses (faults)
         self._last_iterate: P.Iterate | None = None
         self._stopping = False
         self._byes: set[int] = set()
@@ -839,7 +840,8 @@ class Coordinator:
         """``Links(t)``: the channel of step t (faults included), published (``replay``:
         not published)."""
         cfg, channel = self.cfg, self.channel
-        parts, robot_loss, impair, link_loss = self.faults.channel(t)
+        parts, robot_loss, impair, link_loss, bursts = self.faults.channel(t)
+        self._bursts = bursts
         channel.update(
             self.world.positions(),
             partitions=parts,
@@ -864,6 +866,7 @@ class Coordinator:
                 P.Impairment(robot=r, loss=v[0], delay_ms=v[1], jitter_ms=v[2])
                 for r, v in sorted(impair.items())
             ],
+            bursts=bursts,
         )
         if not replay:
             self._put(P.ctl_key(self.run, "links"), self._last_links)
@@ -1078,6 +1081,7 @@ class Coordinator:
                 out[r] = []
                 continue
             loss = combined_loss(cfg.channel.loss, robot_loss, self.channel.path, snd, r)
+            loss = with_bursts(loss, self._bursts, cfg.channel.seed, snd, r, t, k)
             ok = delivered(up, loss, cfg.channel.seed, snd, r, t, k)
             out[r] = [int(s) for s in snd[ok]]
         return out

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.special import ndtr
 
 from agent.gbp.keys import uniform
-from agent.transport import LOSS_TAG, link_loss
+from agent.transport import LOSS_TAG, burst_bad, burst_loss, link_loss
 
 
 @dataclass(frozen=True)
@@ -200,6 +200,21 @@ def combined_loss(
     if path is not None:
         p = 1.0 - (1.0 - p) * (1.0 - path[snd, rcv])
     return p
+
+
+def with_bursts(loss, bursts: list, seed: int, snd: np.ndarray, rcv: int, step: int, it: int):
+    """``loss`` of the links ``snd -> rcv`` at iteration ``it`` of ``step`` with the bursty
+    losses ``bursts`` (``protocol.Burst``, in ``LinkState``'s order, as the senders'
+    transports apply them: :meth:`agent.transport.LinkView.delivered`) on top."""
+    for b in bursts:
+        if rcv not in b.receivers:
+            continue
+        on = np.isin(snd, b.senders) & (snd != rcv)
+        if on.any():
+            loss = np.array(np.broadcast_to(loss, snd.shape), dtype=np.float64)
+            bad = burst_bad(seed, snd[on], rcv, step, it + 1, b)[..., -1]
+            loss[on] = burst_loss(loss[on], bad, b)
+    return loss
 
 
 def delivered(up: np.ndarray, loss, seed: int, snd, rcv, step: int, it: int) -> np.ndarray:

@@ -8,10 +8,11 @@ import contextlib
 import dataclasses
 import threading
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
+import protocol as P
 from coordinator.runtime.faults.backends import FaultBackend, NoBackend
 from coordinator.runtime.faults.schedule import Fault, check_schedule, parse_fault
 
@@ -46,6 +47,22 @@ class Impairments:
         self.delay = [0.0] * n
         self.jitter = [0.0] * n
         self.link_keep: np.ndarray | None = None  # (N, N) of the links from: to: name
+        self.bursts: list[P.Burst] = []
+
+    def burst(self, f: Fault) -> None:
+        """A bursty loss (:class:`~coordinator.runtime.faults.kinds.Burst`) on its links."""
+        to_good = 1.0 / f.burst
+        self.bursts.append(
+            P.Burst(
+                senders=list(f.frm),
+                receivers=list(f.to),
+                loss_good=f.loss_good,
+                loss_bad=f.loss_bad,
+                to_bad=f.bad_share * to_good / (1.0 - f.bad_share),
+                to_good=to_good,
+                bad_share=f.bad_share,
+            )
+        )
 
     def lose_links(self, frm: tuple[int, ...], to: tuple[int, ...], fraction: float) -> None:
         """Lose ``fraction`` of the batches from each robot of ``frm`` to each of ``to``."""
@@ -77,6 +94,19 @@ class Impairments:
     def by_robot(self) -> dict[int, Link]:
         loss = self.loss()
         return {r: (loss[r], self.delay[r], self.jitter[r]) for r in range(self.n)}
+
+
+class ChannelFaults(NamedTuple):
+    """The faults' part of a step's channel: the partition ``groups`` (None: the configured
+    ones), the per-robot ``robot_loss`` (N,), the channel-layer ``impair`` of the robots
+    that have any (for ``LinkState.impair``), the ``link_loss`` of the links faults name by
+    from:/to: ((N, N), None if none does) and the ``bursts`` (for ``LinkState.bursts``)."""
+
+    groups: Groups | None
+    robot_loss: list[float]
+    impair: dict[int, Link]
+    link_loss: np.ndarray | None
+    bursts: list[P.Burst]
 
 
 @dataclass
@@ -156,16 +186,11 @@ class FaultInjector:
                 getattr(f.action, layer)(f, imp, self.caps)
         return imp
 
-    def channel(
-        self, t: int
-    ) -> tuple[Groups | None, list[float], dict[int, Link], np.ndarray | None]:
-        """For step ``t``: the partition groups (None: the configured ones), the per-robot
-        channel loss (N,), the channel-layer impairments of the robots that have any (for
-        ``LinkState.impair``), and the loss of the links faults name by from:/to: ((N, N),
-        None if none does)."""
+    def channel(self, t: int) -> ChannelFaults:
+        """What the faults do to the channel model at step ``t``."""
         imp = self._impairments(t, "channel")
         some = {r: v for r, v in imp.by_robot().items() if v != NO_IMPAIRMENT}
-        return imp.groups, imp.loss(), some, imp.link_loss()
+        return ChannelFaults(imp.groups, imp.loss(), some, imp.link_loss(), imp.bursts)
 
     # -------------------------------------------------------------- step boundaries
     def begin_step(self, t: int, hooks: Hooks) -> None:

@@ -171,6 +171,62 @@ class Loss(Impairment):
         return super().how(f, caps, backend)
 
 
+class Burst(FaultKind):
+    """``burst: L``: bursty loss (Gilbert-Elliott) on the links ``from:`` robots ``to:``
+    robots (default all to all, one direction each), in the channel model: each link is
+    good or bad, losing ``loss_good`` (default 0) or ``loss_bad`` (default 1) of its
+    batches; bursts last ``L`` iterations on average (>= 1) and take ``bad_share`` (0..1,
+    required) of the iterations. The chain starts each step afresh from that share."""
+
+    name = "burst"
+    extra = ("from", "to", "bad_share", "loss_bad", "loss_good")
+
+    def parse(self, entry: dict[str, Any], where: str, n: int) -> dict[str, Any]:
+        length = entry["burst"]
+        if isinstance(length, bool) or not isinstance(length, int | float) or not length >= 1:
+            raise FaultError(
+                f"{where}.burst: a mean burst length of at least 1 iteration, got {length!r}"
+            )
+        if "bad_share" not in entry:
+            raise FaultError(f"{where}.bad_share: missing (the share of iterations in bursts)")
+        share = fraction(entry["bad_share"], f"{where}.bad_share")
+        to_good = 1.0 / float(length)
+        if share >= 1.0 or share * to_good / (1.0 - share) > 1.0:
+            raise FaultError(
+                f"{where}.bad_share: {share!r} cannot go with bursts of {length!r} iterations "
+                "(the chain would have to go bad more often than every iteration)"
+            )
+        return {
+            "burst": float(length),
+            "bad_share": share,
+            "loss_bad": fraction(entry.get("loss_bad", 1.0), f"{where}.loss_bad"),
+            "loss_good": fraction(entry.get("loss_good", 0.0), f"{where}.loss_good"),
+            "frm": robot_list(entry.get("from"), f"{where}.from", n),
+            "to": robot_list(entry.get("to"), f"{where}.to", n),
+            "layer": "channel",
+        }
+
+    def from_text(self, text: str) -> Any:
+        return float(text)
+
+    def describe(self, f: Fault) -> dict[str, Any]:
+        return {
+            "burst": f.burst,
+            "bad_share": f.bad_share,
+            "loss_bad": f.loss_bad,
+            "loss_good": f.loss_good,
+            "from": list(f.frm),
+            "to": list(f.to),
+            "mean_loss": (1 - f.bad_share) * f.loss_good + f.bad_share * f.loss_bad,
+        }
+
+    def channel(self, f: Fault, imp: Impairments, caps: Caps) -> None:
+        imp.burst(f)
+
+    def how(self, f: Fault, caps: Caps, backend: str) -> dict[str, str]:
+        return {"channel": "transport drops GBP batches in bursts (LinkState.bursts)"}
+
+
 class Delay(Impairment):
     """``delay: MS``, ``jitter: MS``: latency added; in the channel model where the kernel
     has no netem."""
@@ -329,7 +385,8 @@ class Restart(ContainerFault):
 
 
 KINDS: dict[str, FaultKind] = {
-    k.name: k for k in (Loss(), Delay(), Partition(), Pause(), Unpause(), Kill(), Restart())
+    k.name: k
+    for k in (Loss(), Burst(), Delay(), Partition(), Pause(), Unpause(), Kill(), Restart())
 }
 ACTIONS = tuple(KINDS)  # the action keys of a schedule entry
 CONTAINER_ACTIONS = tuple(name for name, k in KINDS.items() if k.container)

@@ -27,6 +27,10 @@ class Fault:
     frm: tuple[int, ...] = ()  # a loss on the links from these robots (from:) ...
     to: tuple[int, ...] = ()  # ... to these (to:); both empty: every link of robots
     loss: float = 0.0  # fraction
+    burst: float = 0.0  # mean burst length [iterations] of a bursty loss
+    bad_share: float = 0.0  # its share of iterations in the bad state
+    loss_bad: float = 1.0  # its loss in the bad state
+    loss_good: float = 0.0  # ... and in the good one
     delay_ms: float = 0.0
     jitter_ms: float = 0.0
     layer: str = "both"
