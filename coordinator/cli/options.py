@@ -420,10 +420,14 @@ def print_faults(res: dict, console: Console | None = None) -> None:
         span = f"steps {f['from_step']}..{'end' if f['to_step'] is None else f['to_step']}"
         if f["kind"] in ("restart", "unpause"):
             span = f"step {f['from_step']}"
-        shown = ("loss", "delay_ms", "jitter_ms", "groups", "layer")
+        shown = ("loss", "delay_ms", "jitter_ms", "groups", "layer", "burst", "bad_share")
+        shown += ("loss_bad", "loss_good", "mean_loss")
         extra = {k: v for k, v in f.items() if k in shown}
+        who = f"robots {f['robots']}"
+        if "from" in f:
+            who = f"links from {f['from']} to {f['to']}"
         console.print(
-            f"fault {f['id']}: {f['kind']} robots {f['robots']} {span} {extra or ''}"
+            f"fault {f['id']}: {f['kind']} {who} {span} {extra or ''}"
             f"{' errors: ' + '; '.join(f['errors']) if f.get('errors') else ''}"
         )
     for r in res.get("rejoined") or []:
