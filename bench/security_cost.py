@@ -7,13 +7,17 @@ After one untimed run (it starts the agents' fork server and fills the caches), 
 settings in turn, ``--repeats`` times each, in a rotating order: everything on
 (``swarm run``'s default), authentication and access control without the receivers'
 belief checks, and none of it (``swarm run --insecure``, checks off). Reports each one's
-wall times, median and ratio to the last; the estimates of every run must be equal (the
-checks refuse nothing in a clean run).
+wall times, median and ratio to the last, and the same of the CPU time the run's processes
+used (the agents' own, from their ``bye`` events, and this process's: the coordinator and
+the embedded router), which other jobs on the machine disturb less than the wall time; the
+estimates of every run must be equal (the checks refuse nothing in a clean run).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import resource
 import statistics
 import tempfile
 import time
@@ -32,14 +36,30 @@ SETTINGS = {
 }
 
 
-def one(cfg, out: Path, secure: bool, checks: bool) -> tuple[float, list[np.ndarray]]:  # noqa: ANN001
-    """Wall time and estimates of one ``swarm run``."""
-    t0 = time.perf_counter()
+def _self_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def agents_cpu(out: Path) -> float:
+    """The CPU seconds of a run's agents, summed over their ``bye`` events."""
+    total = 0.0
+    for f in (out / "logs").glob("agent-*.jsonl"):
+        for line in f.read_text().splitlines():
+            if '"bye"' in line:
+                total += float(json.loads(line)["fields"]["cpu_s"])
+    return total
+
+
+def one(cfg, out: Path, secure: bool, checks: bool) -> tuple[float, float, list[np.ndarray]]:  # noqa: ANN001
+    """Wall time, CPU time and estimates of one ``swarm run``."""
+    t0, c0 = time.perf_counter(), _self_cpu()
     res = run_emulator(cfg, out, secure=secure, belief_checks=checks)
     wall = time.perf_counter() - t0
+    cpu = _self_cpu() - c0 + agents_cpu(out)
     assert res.estimates is not None, "a robot reported no estimates"
     assert res.extra["refused"]["rejected"] == {}, res.extra["refused"]
-    return wall, list(res.estimates)
+    return wall, cpu, list(res.estimates)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -54,26 +74,36 @@ def main(argv: list[str] | None = None) -> None:
     root = Path(tempfile.mkdtemp(prefix="bench-security-"))
     names = list(SETTINGS)
     times: dict[str, list[float]] = {n: [] for n in names}
-    _, ref = one(cfg, root / "warm-up", True, True)
+    cpus: dict[str, list[float]] = {n: [] for n in names}
+    _, _, ref = one(cfg, root / "warm-up", True, True)
     for r in range(a.repeats):
         for j in range(len(names)):
             name = names[(r + j) % len(names)]
-            wall, est = one(cfg, root / f"{r}-{j}", *SETTINGS[name])
+            wall, cpu, est = one(cfg, root / f"{r}-{j}", *SETTINGS[name])
             times[name].append(wall)
+            cpus[name].append(cpu)
             for x, y in zip(ref, est, strict=True):
                 assert np.array_equal(x, y), "the estimates differ between runs"
-            print(f"repeat {r}: {name}: {wall:.1f} s", flush=True)
+            print(f"repeat {r}: {name}: {wall:.1f} s, {cpu:.1f} s of CPU", flush=True)
     base = statistics.median(times[names[-1]])
+    cbase = statistics.median(cpus[names[-1]])
     print()
     print(f"`python -m bench.security_cost --robots {a.robots} --steps {a.steps} "
           f"--iters {a.iters} --seed {a.seed} --repeats {a.repeats}`")  # fmt: skip
     print()
-    print("| run | wall times [s] | median [s] | median / insecure |")
-    print("| --- | --- | --- | --- |")
+    print(
+        "| run | wall times [s] | median [s] | median / insecure "
+        "| CPU times [s] | median [s] | median / insecure |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for name in names:
-        med = statistics.median(times[name])
+        med, cmed = statistics.median(times[name]), statistics.median(cpus[name])
         walls = ", ".join(f"{t:.1f}" for t in times[name])
-        print(f"| {name} | {walls} | {med:.1f} | {med / base:.3f} |")
+        cs = ", ".join(f"{t:.1f}" for t in cpus[name])
+        print(
+            f"| {name} | {walls} | {med:.1f} | {med / base:.3f} "
+            f"| {cs} | {cmed:.1f} | {cmed / cbase:.3f} |"
+        )
     print("\nestimates: equal in every run")
 
 
