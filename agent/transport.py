@@ -107,7 +107,7 @@ class LinkView:
     loss: float = 0.0
     seed: int = 0
     impair: dict[int, tuple[float, float, float]] = field(default_factory=dict)  # loss, ms, ms
-    path: dict[int, float] = field(default_factory=dict)  # peer -> its link's path loss
+    own: dict[int, float] = field(default_factory=dict)  # peer -> its link's own loss
     bursts: list[P.Burst] = field(default_factory=list)  # bursty loss on some links
 
     @classmethod
@@ -119,7 +119,7 @@ class LinkView:
             loss=msg.loss,
             seed=msg.seed,
             impair={i.robot: (i.loss, i.delay_ms, i.jitter_ms) for i in msg.impair},
-            path=msg.path_loss(me) if me is not None else {},
+            own=msg.own_loss(me) if me is not None else {},
             bursts=[b for b in msg.bursts if me in b.senders] if me is not None else [],
         )
 
@@ -136,8 +136,8 @@ class LinkView:
                     self.loss, self.impair.get(me, (0.0,))[0], self.impair.get(peer, (0.0,))[0]
                 )
             )
-        if self.path:
-            p = 1.0 - (1.0 - p) * (1.0 - self.path.get(peer, 0.0))
+        if self.own:
+            p = 1.0 - (1.0 - p) * (1.0 - self.own.get(peer, 0.0))
         for b in self.bursts:
             if peer in b.receivers and peer != me:
                 bad = burst_bad(self.seed, me, peer, step, it + 1, b)[-1]

@@ -695,7 +695,7 @@ class LinkState(MessageBase):
             return None
         return next((set(r.peers) for r in self.up if r.robot == robot), set())
 
-    def path_loss(self, robot: int) -> dict[int, float]:
+    def own_loss(self, robot: int) -> dict[int, float]:
         """The own loss of each of ``robot``'s links (empty without one: :class:`Reach`)."""
         for r in self.up or ():
             if r.robot == robot and r.loss is not None:

@@ -852,7 +852,7 @@ class Coordinator:
             cfg.channel.comm_range is None
             and not cfg.channel.partitions
             and parts is None
-            and channel.path is None
+            and channel.own is None
         )
         up = None if unlimited else [self._reach(s) for s in range(self.n)]
         groups = [list(g) for g in (parts if parts is not None else cfg.channel.partitions)]
@@ -1080,7 +1080,7 @@ class Coordinator:
             if len(snd) == 0:
                 out[r] = []
                 continue
-            loss = combined_loss(cfg.channel.loss, robot_loss, self.channel.path, snd, r)
+            loss = combined_loss(cfg.channel.loss, robot_loss, self.channel.own, snd, r)
             loss = with_bursts(loss, self._bursts, cfg.channel.seed, snd, r, t, k)
             ok = delivered(up, loss, cfg.channel.seed, snd, r, t, k)
             out[r] = [int(s) for s in snd[ok]]

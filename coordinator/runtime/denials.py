@@ -22,6 +22,7 @@ counts all of them. Tracing every decision costs the router time: it is a router
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import sys
@@ -165,8 +166,6 @@ class DenialLog:
 def read_totals(router_log: Path) -> list[dict[str, Any]] | None:
     """The ``access_denied_total`` of a router's log (the last one: a restarted router
     logs its own); None if it has none (the router did not log denials, or was killed)."""
-    import json
-
     found = None
     try:
         with router_log.open(errors="replace") as f:

@@ -147,7 +147,7 @@ class Channel:
     ever_up: np.ndarray | None = None
     robot_loss: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) impairments
     #: (N, N) each link's own loss this step (path loss, and faults on some links), or None
-    path: np.ndarray | None = None
+    own: np.ndarray | None = None
 
     def update(
         self,
@@ -164,41 +164,42 @@ class Channel:
         self.ever_up = self.up.copy() if self.ever_up is None else (self.ever_up | self.up)
         n = len(positions)
         self.robot_loss = np.zeros(n) if robot_loss is None else np.asarray(robot_loss, float)
-        self.path = None
+        self.own = None
         if self.cfg.path_loss is not None:
-            self.path = self.cfg.path_loss.loss(distances(positions))
-            np.fill_diagonal(self.path, 0.0)
+            self.own = self.cfg.path_loss.loss(distances(positions))
+            np.fill_diagonal(self.own, 0.0)
         if link_loss is not None:
-            own = np.asarray(link_loss, dtype=np.float64)
-            self.path = own if self.path is None else 1.0 - (1.0 - self.path) * (1.0 - own)
+            faults = np.asarray(link_loss, dtype=np.float64)
+            self.own = faults if self.own is None else 1.0 - (1.0 - self.own) * (1.0 - faults)
 
     def loss_of(self, snd: np.ndarray, rcv: np.ndarray) -> np.ndarray | float:
         """Drop probability of each link (the configured loss when nothing is impaired and
         there is no path loss)."""
-        return combined_loss(self.cfg.loss, self.robot_loss, self.path, snd, rcv)
+        return combined_loss(self.cfg.loss, self.robot_loss, self.own, snd, rcv)
 
     def reach_loss(self, s: int, peers: np.ndarray) -> list[float] | None:
         """The own loss of ``s``'s links to ``peers`` (what its ``Reach`` carries), None
         without path loss or faults on single links."""
-        if self.path is None:
+        if self.own is None:
             return None
-        return [float(x) for x in self.path[s, peers]]
+        return [float(x) for x in self.own[s, peers]]
 
     def delivered(self, snd: np.ndarray, rcv: np.ndarray, step: int, it: int) -> np.ndarray:
         return delivered(self.up, self.loss_of(snd, rcv), self.cfg.seed, snd, rcv, step, it)
 
 
 def combined_loss(
-    loss: float, robot_loss: np.ndarray | None, path: np.ndarray | None, snd, rcv
+    loss: float, robot_loss: np.ndarray | None, own: np.ndarray | None, snd, rcv
 ) -> np.ndarray | float:
     """The drop probability of links ``snd -> rcv``: the channel's ``loss``, both robots'
-    impairments (``robot_loss``, (N,)) and the links' ``path`` loss ((N, N)), independent;
+    impairments (``robot_loss``, (N,)) and the links' ``own`` loss ((N, N): path loss and
+    faults on single links), independent;
     exactly ``loss`` when there are neither (so the decisions of such a run stay the same)."""
     p = loss
     if robot_loss is not None and np.any(robot_loss > 0):
         p = link_loss(loss, robot_loss[snd], robot_loss[rcv])
-    if path is not None:
-        p = 1.0 - (1.0 - p) * (1.0 - path[snd, rcv])
+    if own is not None:
+        p = 1.0 - (1.0 - p) * (1.0 - own[snd, rcv])
     return p
 
 
