@@ -1,15 +1,18 @@
 # gbp-swarm for `docker stack deploy` (Docker swarm mode, one or many machines).
-#
+# All in one (a one-node swarm if there is none, credentials, run, logs, teardown):
+#   swarm compose-run --engine swarm --robots 8 --steps 16 --iters 10
+# By hand, without credentials:
 #   docker swarm init                                   # once, on the manager
 #   docker save gbp-swarm:latest | ssh NODE docker load # every node (no registry)
 #   SWARM_ROBOTS=8 SWARM_RUN=run1 docker stack deploy -c compose.stack.yaml --resolve-image never gbp
 #   docker service logs -f gbp_coordinator
 #   docker stack rm gbp
 #
-# What differs from compose.yaml (see docs/compose.md, "Beyond one machine"): no
+# What differs from compose.yaml (see docs/compose.md, "Docker Swarm"): no
 # depends_on (every program waits for the router itself, SWARM_ROUTER_TIMEOUT); replicas
-# instead of --scale; an overlay network; restart policies under deploy; ./runs must exist
-# at the same path on every node (each node keeps the logs of its own containers).
+# instead of --scale; an overlay network; the router by DNS (endpoint_mode: dnsrr); restart
+# policies under deploy; ./runs must exist at the same path on every node (each node keeps
+# the logs of its own containers).
 # Check the file without a swarm: docker stack config -c compose.stack.yaml
 version: "3.8"
 
@@ -36,6 +39,9 @@ services:
     deploy:
       replicas: 1
       restart_policy: {condition: any}
+      # the name resolves to the task's own address: through the default virtual IP a
+      # TCP connect to the router hung here (docs/compose.md, "Docker Swarm")
+      endpoint_mode: dnsrr
 
   coordinator:
     image: ${GBP_SWARM_IMAGE:-gbp-swarm:latest}
@@ -43,10 +49,29 @@ services:
     environment:
       <<: *swarm-env
       SWARM_ROBOTS: ${SWARM_ROBOTS:-8}
-      SWARM_STEPS: ${SWARM_STEPS:-20}
-      SWARM_ITERS: ${SWARM_ITERS:-30}
-      SWARM_SEED: ${SWARM_SEED:-0}
+      # passed on when set in the shell, else the coordinator's defaults
+      SWARM_STEPS:
+      SWARM_ITERS:
+      SWARM_SEED:
+      SWARM_CALIB:
+      SWARM_ROBUST:
+      SWARM_DROPOUT:
+      SWARM_OUTLIERS:
+      SWARM_LAMBDA_MAX:
+      SWARM_PAPER_LAMBDA:
+      SWARM_COMM_RANGE:
+      SWARM_COMM_LOSS:
+      SWARM_PARTITIONS:
+      SWARM_PATH_LOSS:
+      SWARM_SENSOR:
+      SWARM_WINDOW:
+      SWARM_WINDOW_PRIOR:
+      SWARM_FAULTS:
+      SWARM_FAULT_BACKEND:
+      SWARM_RUN_MODE:
+      SWARM_RATE:
       SWARM_JOIN_TIMEOUT: ${SWARM_JOIN_TIMEOUT:-600}
+      SWARM_REPORT_TIMEOUT:
     networks: [swarm]
     volumes:
       - ${GBP_SWARM_RUNS:-./runs}:/runs

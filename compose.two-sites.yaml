@@ -128,6 +128,7 @@ services:
       SWARM_JOURNAL_DIR: /journal
       SWARM_HEALTH_FILE: /tmp/swarm-agent.health
       SWARM_BATCH_TIMEOUT:
+      SWARM_PROCESSES:        # robots per container (swarm compose-run --agents-per-container)
     networks: [site_a]
     depends_on:
       router_a:
@@ -141,6 +142,7 @@ services:
       SWARM_JOURNAL_DIR: /journal
       SWARM_HEALTH_FILE: /tmp/swarm-agent.health
       SWARM_BATCH_TIMEOUT:
+      SWARM_PROCESSES:        # robots per container (swarm compose-run --agents-per-container)
     networks: [site_b]
     depends_on:
       router_b:

@@ -112,6 +112,7 @@ services:
       SWARM_JOURNAL_DIR: /journal
       SWARM_HEALTH_FILE: /tmp/swarm-agent.health
       SWARM_BATCH_TIMEOUT:
+      SWARM_PROCESSES:        # robots per container (swarm compose-run --agents-per-container)
     cap_add:
       - NET_ADMIN     # netem/iptables inside the robot's own network namespace
     networks: [swarm]

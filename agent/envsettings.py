@@ -86,6 +86,7 @@ KNOWN = {
     "SWARM_CREDENTIALS",  # also the coordinator's
     "SWARM_CREDENTIALS_WAIT",
     "SWARM_BELIEF_CHECKS",
+    "SWARM_PROCESSES",
     # coordinator (every run option)
     "SWARM_ROBOTS",
     "SWARM_PLACEMENT",

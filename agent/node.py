@@ -45,6 +45,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import zenoh  # noqa: E402
 
 import protocol as P  # noqa: E402
+from agent import siblings  # noqa: E402
 from agent.credentials import Credentials, CredentialsError  # noqa: E402
 from agent.credentials import load as load_credentials  # noqa: E402
 from agent.envsettings import (  # noqa: E402
@@ -103,6 +104,7 @@ class AgentConfig:
     credentials_wait_s: float = 0.0
     credentials_setting: tuple[str, str] = ("--credentials", "--want-id")
     belief_checks: bool = True  # the checks of docs/design/security.md (off: to measure them)
+    processes: int = 1  # robots this command runs, each its own forked process (siblings.py)
 
     def zenoh_config(self) -> zenoh.Config:
         security = Security(credentials=self.credentials) if self.credentials else None
@@ -817,6 +819,13 @@ def parse_args(argv: list[str] | None) -> AgentConfig:
     )
     p.add_argument("--router-timeout", type=float, default=30.0, help=ROUTER_TIMEOUT_HELP)
     p.add_argument(
+        "--processes",
+        type=int,
+        default=1,
+        help="run this many robots, each its own process forked from this one after the "
+        "imports (agent/siblings.py: credentials robot-<k>.json, journal <dir>/<k>) [count]",
+    )
+    p.add_argument(
         "--health-file",
         type=Path,
         default=None,
@@ -845,6 +854,13 @@ def parse_args(argv: list[str] | None) -> AgentConfig:
         v = getattr(a, dest)
         if not v > 0:
             p.error(f"{source(flag, dest, v, applied)}: must be > 0, got {v}")
+    if a.processes < 1:
+        p.error(f"{source('--processes', 'processes', a.processes, applied)}: must be >= 1")
+    if a.processes > 1 and a.want_id is not None:
+        p.error(
+            f"{source('--want-id', 'want_id', a.want_id, applied)}: one id for "
+            f"{a.processes} robots (--processes)"
+        )
     if a.want_id is not None and a.want_id < 0:
         p.error(f"{source('--want-id', 'want_id', a.want_id, applied)}: must be >= 0")
     try:
@@ -857,7 +873,13 @@ def parse_args(argv: list[str] | None) -> AgentConfig:
     if not a.credentials_wait >= 0:
         wait_where = source("--credentials-wait", "credentials_wait", a.credentials_wait, applied)
         p.error(f"{wait_where}: must be >= 0, got {a.credentials_wait}")
-    if a.credentials is not None and (a.credentials.exists() or a.credentials_wait == 0):
+    if a.processes > 1 and a.credentials is not None and a.credentials_wait == 0:
+        p.error(f"{where}: several robots (--processes) wait for their files: --credentials-wait")
+    if (
+        a.processes == 1
+        and a.credentials is not None
+        and (a.credentials.exists() or a.credentials_wait == 0)
+    ):
         try:
             cred = robot_identity(a.credentials, a.want_id, where, want_where)
         except ValueError as e:
@@ -880,6 +902,7 @@ def parse_args(argv: list[str] | None) -> AgentConfig:
         credentials_wait_s=a.credentials_wait,
         credentials_setting=(where, want_where),
         belief_checks=a.belief_checks,
+        processes=a.processes,
     )
 
 
@@ -920,8 +943,14 @@ def _raise_stop(signum: int, _frame: Any) -> None:
     raise Stopped(f"signal {signum}")
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, sibling: int | None = None) -> int:
+    """``swarm-agent``: one robot; with ``--processes K`` K robots, each a forked child
+    that runs this again as ``sibling`` k (:mod:`agent.siblings`)."""
     cfg = parse_args(argv)
+    if sibling is not None:
+        cfg = siblings.as_sibling(cfg, sibling)
+    elif cfg.processes > 1:
+        return siblings.run(cfg.processes, lambda k: main(argv, sibling=k))
     zenoh.init_log_from_env_or("warn")
     signal.signal(signal.SIGTERM, _raise_stop)
     signal.signal(signal.SIGINT, _raise_stop)

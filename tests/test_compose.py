@@ -264,3 +264,125 @@ def test_router_and_coordinator_crash_and_the_run_goes_on(tmp_path: Path) -> Non
     ref = json.loads((ref_out / "results.json").read_text())
     assert res["final"] == ref["final"] and res["history"] == ref["history"]
     assert leftovers(project) == []
+
+
+def swarm_state() -> tuple[str, list[str]]:
+    """The Engine's swarm membership and its networks' names."""
+    info = subprocess.run(
+        ["docker", "info", "--format", "{{.Swarm.LocalNodeState}}"],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    nets = subprocess.run(
+        ["docker", "network", "ls", "--format", "{{.Name}}"],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    return info.stdout.strip(), sorted(nets.stdout.split())
+
+
+@requires_docker
+def test_a_stack_on_a_swarm_runs_and_leaves_the_swarm_as_found(tmp_path: Path) -> None:
+    """`swarm compose-run --engine swarm`: an authenticated stack of 4 robots on a swarm (a
+    one-node swarm made for the run where the Engine is in none) with kernel-layer loss on
+    robot 1 and a 2 Mbit/s cap on robot 2, two steps each (iptables and tc tbf in their
+    tasks' containers: TCP repairs and waits, so lockstep's estimates do not change). The
+    run ends with `swarm sim`'s metrics exactly, every log gathered from the services, and
+    the Engine as it was: the same swarm state, the same networks, nothing of the stack
+    left."""
+    before = swarm_state()
+    opts = "--robots 4 --steps 6 --iters 5 --seed 1"
+    out, stack = tmp_path / "stack", "gbp-stack"
+    schedule = tmp_path / "loss.yaml"
+    schedule.write_text(
+        "faults:\n  - {at: 2, for: 2, loss: 0.2, robots: [1], layer: kernel}\n"
+        "  - {at: 3, for: 2, rate: 2mbit, robots: [2]}\n"
+    )
+    res = compose_run(out, opts, "--engine", "swarm", "--project", stack, "--faults", str(schedule))
+
+    comp = res["compose"]
+    assert comp["engine"] == "swarm" and comp["project"] == stack
+    assert comp["swarm"]["found"] == before[0]
+    assert comp["swarm"]["initialised"] == (before[0] == "inactive") == comp["swarm"]["left"]
+    # each task's container got one robot's credentials; the faults went there
+    sec = comp["security"]
+    assert sec["authentication"] == "usrpwd" and sec["access_control"] is True
+    placement = sec["placement"]
+    assert sorted(placement, key=int) == ["0", "1", "2", "3"]
+    assert all(name.startswith(f"{stack}_agent.") for name in placement.values())
+    assert len(set(placement.values())) == 4
+    loss, rate = res["faults"]
+    assert (loss["from_step"], loss["to_step"], loss["robots"]) == (2, 3, [1])
+    assert loss["how"]["kernel"] == "iptables" and not loss.get("errors"), loss
+    assert (rate["from_step"], rate["to_step"], rate["robots"]) == (3, 4, [2])
+    assert rate["how"]["kernel"] == "tbf" and rate["rate_bps"] == 2e6, rate
+    coord = [json.loads(x) for x in (out / "coordinator.jsonl").read_text().splitlines()]
+    made = [e["fields"] for e in coord if e["event"] == "kernel_impairment"]
+    assert [(f["robot"], f["step"], round(f["loss"], 9), f["rate_bps"]) for f in made] == [
+        (1, 2, 0.2, 0.0),
+        (2, 3, 0.0, 2e6),
+        (1, 4, 0.0, 0.0),
+        (2, 5, 0.0, 0.0),
+    ]
+    assert all(f"iptables in {placement['1']}" in f["how"] for f in made[::2]), made
+    assert all(f"tbf in {placement['2']}" in f["how"] for f in made[1::2]), made
+    assert all(
+        e["fields"]["want_id"] == e["fields"]["robot"] for e in coord if e["event"] == "join"
+    )
+    assert comp["memory"]["by_service"]["agent"]["containers"] == 4
+
+    # every agent's log, and every container's output, gathered from the services
+    logs = agent_logs(out)
+    assert len(logs) == 4 and all(recs[-1]["event"] == "bye" for recs in logs)
+    output = (out / "compose.log").read_text()
+    assert f"{stack}_router." in output and f"{stack}_coordinator." in output
+
+    # the same estimates as in process
+    ref_out = tmp_path / "sim"
+    r = subprocess.run(
+        [sys.executable, "-m", "coordinator.cli", "sim", *opts.split(), "--out", str(ref_out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    ref = json.loads((ref_out / "results.json").read_text())
+    assert res["final"] == ref["final"] and res["history"] == ref["history"]
+
+    # the Engine as it was found
+    assert swarm_state() == before
+    left = subprocess.run(
+        ["docker", "ps", "-aq", "--filter", f"label=com.docker.stack.namespace={stack}"],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert left.stdout.split() == []
+
+
+@requires_docker
+def test_several_robots_per_container(tmp_path: Path) -> None:
+    """`--agents-per-container 4`: 8 authenticated robots in 2 agent containers, each robot
+    its own process forked in its container from one warmed parent; kernel-layer loss on the
+    whole second container for two steps. The estimates are `swarm sim`'s exactly; each
+    container holds 4 robots by the placement, and the memory per robot is reported."""
+    opts = "--robots 8 --steps 4 --iters 5 --seed 2"
+    out = tmp_path / "per4"
+    schedule = tmp_path / "loss.yaml"
+    schedule.write_text("faults:\n  - {at: 2, for: 2, loss: 0.2, robots: [4, 5, 6, 7]}\n")
+    res = compose_run(out, opts, "--agents-per-container", "4", "--faults", str(schedule))
+    mem = res["compose"]["memory"]
+    assert mem["by_service"]["agent"]["containers"] == 2 and mem["robots_per_container"] == 4
+    assert mem["per_robot_mb"] == pytest.approx(mem["by_service"]["agent"]["total_mb"] / 8)
+    placement = res["compose"]["security"]["placement"]
+    held = {c: sorted(int(r) for r in placement if placement[r] == c) for c in placement.values()}
+    assert sorted(held.values()) == [[0, 1, 2, 3], [4, 5, 6, 7]]
+    (loss,) = res["faults"]
+    assert loss["how"]["kernel"] in ("iptables", "netem") and not loss.get("errors"), loss
+    logs = agent_logs(out)
+    assert len(logs) == 8 and all(recs[-1]["event"] == "bye" for recs in logs)
+    pid = {recs[-1]["fields"]["robot"]: recs[-1]["pid"] for recs in logs}
+    assert all(len({pid[r] for r in robots}) == 4 for robots in held.values())  # 4 processes
+    ref_out = tmp_path / "sim"
+    r = subprocess.run(
+        [sys.executable, "-m", "coordinator.cli", "sim", *opts.split(), "--out", str(ref_out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    ref = json.loads((ref_out / "results.json").read_text())
+    assert res["final"] == ref["final"] and res["history"] == ref["history"]
+    assert leftovers(res["compose"]["project"]) == []

@@ -41,13 +41,14 @@ def bad(doc, match: str) -> None:
 
 def test_schedule_parses_every_kind() -> None:
     fs = load_schedule(Path(__file__).parents[1] / "faults" / "example.yaml", N, STEPS)
-    kinds = ["loss", "loss", "burst", "delay", "partition", "pause", "kill", "restart"]
+    kinds = ["loss", "loss", "burst", "delay", "rate", "partition", "pause", "kill", "restart"]
     assert [f.kind for f in fs] == kinds
-    loss, link, burst, delay, part, pause, kill, restart = fs
+    loss, link, burst, delay, rate, part, pause, kill, restart = fs
     assert (loss.start, loss.end, loss.loss, loss.robots) == (2, 5, 0.3, (0, 1, 2))
     assert (link.frm, link.to, link.loss, link.layer) == ((5,), (6, 7), 0.8, "channel")
     assert (burst.burst, burst.bad_share, burst.frm, burst.to) == (4.0, 0.25, (7,), tuple(range(N)))
     assert (delay.delay_ms, delay.jitter_ms) == (40.0, 10.0)
+    assert (rate.rate_bps, rate.robots, rate.layer, rate.end) == (2e5, (2,), "kernel", 6)
     assert part.groups == ((0, 1, 2, 3), (4, 5, 6, 7))
     assert (pause.start, pause.end, pause.robots) == (6, 8, (6,))
     assert (kill.end, restart.start, restart.wait) == (None, 12, True)
@@ -106,10 +107,47 @@ def test_schedule_parses_every_kind() -> None:
             r"faults\[1\]\.partition: overlaps faults\[0\]",
         ),
         ("kill everyone", r"faults: expected a list"),
+        ([{"at": 2, "rate": "fast"}], r"faults\[0\]\.rate: 'fast' is not a rate \(e\.g\."),
+        ([{"at": 2, "rate": "2 mb"}], r"faults\[0\]\.rate: '2 mb' is not a rate"),
+        ([{"at": 2, "rate": 100}], r"faults\[0\]\.rate: must be between 8000 and .* got 100$"),
+        ([{"at": 2, "rate": "-1mbit"}], r"faults\[0\]\.rate: '-1mbit' is not a rate"),
+        (
+            [{"at": 2, "rate": "1mbit", "layer": "channel"}],
+            r"faults\[0\]\.layer: a rate is made in the kernel only \(tc\), got 'channel'",
+        ),
     ],
 )
 def test_bad_schedules_name_the_field_and_value(doc, match: str) -> None:
     bad(doc, match)
+
+
+def test_rates_parse_with_tc_units_and_the_lowest_cap_holds() -> None:
+    from coordinator.runtime.faults.injector import Impairments
+
+    doc = [
+        {"at": 2, "rate": "2mbit"},
+        {"at": 2, "rate": 500_000, "robots": [1]},
+        {"at": 3, "for": 2, "rate": "64kbit/s", "robots": [1, 2]},
+        {"at": 2, "rate": "1Gbit", "robots": [3]},
+    ]
+    fs = parse_schedule(doc, N, STEPS)
+    assert [f.rate_bps for f in fs] == [2e6, 5e5, 64e3, 1e9]
+    inj = FaultInjector(fs, N)
+    inj.caps = {"loss": "iptables", "delay": None, "rate": "tbf"}
+    rates = {t: [k[3] for k in inj._impairments(t, "kernel").kernels().values()] for t in (2, 3, 5)}
+    assert rates[2] == [2e6, 5e5] + [2e6] * 6  # robot 3: 2 Mbit/s under 1 Gbit/s
+    assert rates[3] == [2e6, 64e3, 64e3] + [2e6] * 5
+    assert rates[5] == rates[2]
+    imp = Impairments(2)
+    imp.cap((0,), 3e5)
+    imp.cap((0,), 4e5)
+    assert imp.kernels() == {0: (0.0, 0.0, 0.0, 3e5), 1: (0.0, 0.0, 0.0, 0.0)}
+    # no tc on this backend: nothing in the kernel, and its record says so
+    inj.caps = {"loss": None, "delay": None, "rate": None}
+    assert all(k == (0.0, 0.0, 0.0, 0.0) for k in inj._impairments(3, "kernel").kernels().values())
+    assert fs[0].action.how(fs[0], inj.caps, "process") == {
+        "kernel": "not available with the process backend"
+    }
 
 
 def test_schedule_file_errors_name_the_setting(tmp_path: Path) -> None:

@@ -34,6 +34,7 @@ LAYERS: list[tuple[str, ...]] = [
         "agent.atomic",
         "agent.warmup",
         "agent.view",
+        "agent.siblings",
     ),
     ("agent.node",),
     ("agent.forkserver", "agent.preload"),

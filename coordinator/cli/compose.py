@@ -32,9 +32,11 @@ from coordinator.deploy.compose import (
     docker_client,
     prepare_out,
     run_name_of,
+    site_a_robots,
     swarm_env,
 )
 from coordinator.deploy.identities import make_secrets
+from coordinator.deploy.stack import STACK_FILE, Stack, SwarmMode, stack_command, swarm_mode
 from coordinator.runs.result import print_report
 from coordinator.runtime.faults import ACTIONS, KINDS, LAYERS, FaultError
 from coordinator.runtime.faults.values import fraction
@@ -62,6 +64,21 @@ def add(sub: Any) -> None:
         default=1,
         help="1: one network and router; 2: two networks, a router each, connected [count]",
     )
+    pc.add_argument(
+        "--engine",
+        choices=["compose", "swarm"],
+        default="compose",
+        help="compose: docker compose up; swarm: docker stack deploy on a swarm (a one-node "
+        "swarm is made where there is none, and left at the end)",
+    )
+    pc.add_argument(
+        "--agents-per-container",
+        type=int,
+        default=1,
+        metavar="K",
+        help="robots per agent container, each its own process forked from one warmed parent "
+        "(agent/siblings.py); --robots (each site's share) must be a multiple [count]",
+    )
     pc.add_argument("--image", default=DEFAULT_IMAGE, help="the image of every service")
     pc.add_argument(
         "--build",
@@ -73,7 +90,8 @@ def add(sub: Any) -> None:
         "--compose-file",
         type=Path,
         default=None,
-        help="(default: compose.yaml, compose.two-sites.yaml with --sites 2)",
+        help="(default: compose.yaml, compose.two-sites.yaml with --sites 2, "
+        "compose.stack.yaml with --engine swarm)",
     )
     pc.add_argument("--project", default=None, help="compose project name (default: gbp-<run>)")
     pc.add_argument(
@@ -95,7 +113,8 @@ def add(sub: Any) -> None:
     pf.add_argument(
         "value",
         metavar="VALUE",
-        help="loss: a fraction 0..1 (0.3 is 30 %%); delay: ms; partition: groups '0,1|2,3'; "
+        help="loss: a fraction 0..1 (0.3 is 30 %%); delay: ms; rate: bit/s or '2mbit'; "
+        "partition: groups '0,1|2,3'; "
         "kill, pause, ...: robot ids '3' / '1,2' / all",
     )
     pf.add_argument(
@@ -109,7 +128,9 @@ def add(sub: Any) -> None:
         default=None,
         help="how long [timesteps] (default: none, to the end)",
     )
-    pf.add_argument("--robots", default=None, help="loss/delay: ids '1,2' or all (default: all)")
+    pf.add_argument(
+        "--robots", default=None, help="loss/delay/rate: ids '1,2' or all (default: all)"
+    )
     pf.add_argument("--jitter", default=None, help="delay: jitter [ms] (default: none)")
     pf.add_argument(
         "--layer",
@@ -165,6 +186,11 @@ def check_settings(a: argparse.Namespace) -> Settings:
     options.check_rate(a)
     if a.sites not in COMPOSE_FILES:
         raise options.ConfigError(f"--sites: invalid value {a.sites!r} (1 or 2)")
+    if a.engine == "swarm" and a.sites != 1:
+        raise options.ConfigError(
+            f"--sites: invalid value {a.sites!r} with --engine swarm (a stack is one site; "
+            "docs/compose.md says how to place robots on several nodes)"
+        )
     if a.sites == 2 and a.robots < 2:
         raise options.ConfigError(
             f"--robots: invalid value {a.robots!r} (--sites 2 needs >= 2 robots)"
@@ -172,13 +198,67 @@ def check_settings(a: argparse.Namespace) -> Settings:
     if not a.join_timeout > 0:
         raise options.ConfigError(f"--join-timeout: invalid value {a.join_timeout!r}")
     schedule = options.load_faults(a, cfg)
+    check_per_container(a, schedule)
     out = (a.out or options.default_out("compose")).resolve()
     run = run_name_of(out)
-    compose_file = a.compose_file or ROOT / COMPOSE_FILES[a.sites]
+    default_file = STACK_FILE if a.engine == "swarm" else COMPOSE_FILES[a.sites]
+    compose_file = a.compose_file or ROOT / default_file
     if not compose_file.exists():
         raise options.ConfigError(f"--compose-file: {str(compose_file)!r} does not exist")
-    project = a.project or re.sub(r"[^a-z0-9_-]", "-", f"gbp-{run}".lower())[:60]
+    # a stack's service names, <stack>_coordinator, must fit Docker's 63 characters
+    longest = 48 if a.engine == "swarm" else 60
+    project = a.project or re.sub(r"[^a-z0-9_-]", "-", f"gbp-{run}".lower())[:longest]
     return Settings(schedule, out, run, compose_file, project)
+
+
+def check_per_container(a: argparse.Namespace, schedule: list) -> None:
+    """``--agents-per-container K``: the robots fill whole containers (robot i in container
+    i // K of its site), and a fault on containers (pause, kill, restart) or in their kernels
+    names whole containers: a container's robots share its processes' fate and its network
+    namespace. ConfigError naming the option or the fault otherwise."""
+    k = a.agents_per_container
+    if k < 1:
+        raise options.ConfigError(f"--agents-per-container: invalid value {k!r} (>= 1)")
+    if k == 1:
+        return
+    if a.engine == "swarm":
+        raise options.ConfigError(
+            f"--agents-per-container: {k} with --engine swarm is not built (a stack's "
+            "replicas are its robots)"
+        )
+    shares = [a.robots] if a.sites == 1 else [site_a_robots(a.robots)]
+    if a.sites == 2:
+        shares.append(a.robots - shares[0])
+    if any(n % k for n in shares):
+        raise options.ConfigError(
+            f"--agents-per-container: {k} does not divide the robots of each site {shares} "
+            f"(--robots {a.robots}, --sites {a.sites})"
+        )
+    for f in schedule:
+        act = f.action
+        if act.container:
+            raise options.ConfigError(
+                f"{f.label}.{f.kind}: a {f.kind} acts on a whole container, which holds "
+                f"{k} robots here (--agents-per-container {k}): use 1 to {f.kind} one robot"
+            )
+        kernel = f.layer in ("kernel", "both") and f.kind in ("loss", "delay", "rate")
+        if not kernel:
+            continue
+        if a.insecure:
+            raise options.ConfigError(
+                f"{f.label}.layer: {f.layer!r} with --agents-per-container {k} and --insecure "
+                "(robots take ids as they join, so no one knows which container holds which): "
+                "use layer: channel"
+            )
+        named = set(f.robots)
+        for c in range(0, a.robots, k):
+            held = set(range(c, c + k))
+            if named & held and not held <= named:
+                raise options.ConfigError(
+                    f"{f.label}.robots: robots {sorted(named & held)} share a container with "
+                    f"{sorted(held - named)} (--agents-per-container {k}), and a {f.kind} in the "
+                    "kernel reaches all of them: name whole containers, or layer: channel"
+                )
 
 
 @contextlib.contextmanager
@@ -250,7 +330,7 @@ def report(console: Console, res: dict[str, Any], project: Project) -> None:
 def cmd_compose_run(a: argparse.Namespace) -> int:
     console = Console()
     s = check_settings(a)
-    compose = compose_command()
+    command = stack_command() if a.engine == "swarm" else compose_command()
     client = docker_client()
     t_build = build_image(a.image, a.build, client, console.print)
     if t_build:
@@ -264,42 +344,84 @@ def cmd_compose_run(a: argparse.Namespace) -> int:
         console.print(
             f"credentials: {secrets.folder} (swarm fault: --credentials {secrets.operator})"
         )
-    with interrupts():
-        project = Project(
-            compose,
-            s.file,
-            s.project,
-            client,
-            s.out,
-            swarm,
-            faults_dir,
-            sites=a.sites,
-            robots=a.robots,
-            image=a.image,
-            sample_period=a.sample_period,
-            secrets=secrets,
-        )
-        try:
-            console.print(
-                f"compose project {s.project}: router, coordinator, {a.robots} agents "
-                f"({a.sites} site{'s' if a.sites > 1 else ''}); out {s.out}"
+    kind = Stack if a.engine == "swarm" else Project
+    swarm_modes: list[SwarmMode] = []
+    try:
+        with interrupts(), engine_mode(a.engine, client, console.print, a.keep) as mode:
+            if mode is not None:
+                swarm_modes.append(mode)
+            project = kind(
+                command,
+                s.file,
+                s.project,
+                client,
+                s.out,
+                swarm,
+                faults_dir,
+                sites=a.sites,
+                robots=a.robots,
+                image=a.image,
+                sample_period=a.sample_period,
+                secrets=secrets,
+                per_container=a.agents_per_container,
             )
-            project.up()
-            with options.progress_bar(console) as prog:
-                project.follow(show_progress(prog, a.robots, a.steps), a.timeout)
-            report(console, project.collect(t_build), project)
-            save_view(a, s.out, console)
-            return 0
-        except KeyboardInterrupt:
-            console.print("interrupted: tearing down")
-            return 130
-        finally:
-            project.close(keep=a.keep)
-            if a.keep:
-                console.print(
-                    f"--keep: project {s.project} left running; {' '.join(project.base)} "
-                    "down -v  removes it"
-                )
+            return run_project(a, s, project, t_build, console)
+    finally:
+        for m in swarm_modes:  # after the swarm was left (or kept, with --keep)
+            record_swarm(s.out, m, keep=a.keep)
+
+
+def run_project(
+    a: argparse.Namespace, s: Settings, project: Project, t_build: float, console: Console
+) -> int:
+    """Up, follow with progress bars, collect and report, then down (unless ``--keep``)."""
+    try:
+        what = "stack" if a.engine == "swarm" else "compose project"
+        console.print(
+            f"{what} {s.project}: router, coordinator, {a.robots} agents "
+            f"({a.sites} site{'s' if a.sites > 1 else ''}); out {s.out}"
+        )
+        project.up()
+        with options.progress_bar(console) as prog:
+            project.follow(show_progress(prog, a.robots, a.steps), a.timeout)
+        report(console, project.collect(t_build), project)
+        save_view(a, s.out, console)
+        return 0
+    except KeyboardInterrupt:
+        console.print("interrupted: tearing down")
+        return 130
+    finally:
+        project.close(keep=a.keep)
+        if a.keep:
+            down = f"rm {s.project}" if a.engine == "swarm" else "down -v"
+            console.print(
+                f"--keep: {s.project} left running; {' '.join(project.base)} {down}  removes it"
+            )
+
+
+@contextlib.contextmanager
+def engine_mode(
+    engine: str, client: Any, log: Callable[[str], None], keep: bool
+) -> Iterator[SwarmMode | None]:
+    """``--engine swarm``: :func:`swarm_mode` (a swarm for the run); compose: nothing."""
+    if engine != "swarm":
+        yield None
+        return
+    with swarm_mode(client, log, keep) as mode:
+        yield mode
+
+
+def record_swarm(out: Path, mode: SwarmMode, keep: bool) -> None:
+    """The swarm's state before the run and what was done to it, in ``results.json``
+    (``compose.swarm``); with ``--keep`` the swarm is not left either."""
+    import json
+
+    path = out / "results.json"
+    if not path.exists():
+        return
+    res = json.loads(path.read_text())
+    res.setdefault("compose", {})["swarm"] = mode.record() | {"kept": keep}
+    path.write_text(json.dumps(res, indent=1))
 
 
 def start_view(a: argparse.Namespace, client: Any, console: Console) -> None:

@@ -19,6 +19,7 @@ from pathlib import Path
 from subprocess import CompletedProcess
 from typing import Any
 
+from coordinator.deploy.engines import COMPOSE, Engine
 from coordinator.deploy.identities import (
     PLACEMENT,
     ComposeSecrets,
@@ -38,7 +39,6 @@ FAULTS_IN_CONTAINER = "/faults/schedule.yaml"
 #: What build-image.sh stamps the image with (of the files git knows: names and content).
 STAMPED = ["pyproject.toml", "setup.cfg", "setup.py", "MANIFEST.in", "README.md", "README.rst"]
 STAMPED += ["LICENSE", "agent", "coordinator", "experiments", "protocol"]
-PROJECT, SERVICE = "com.docker.compose.project", "com.docker.compose.service"  # their labels
 
 
 class ComposeError(RuntimeError):
@@ -142,9 +142,16 @@ class MemorySampler(threading.Thread):
     """Samples every container of a compose project every ``period`` seconds and keeps the
     largest peak seen per container (a container's cgroup vanishes when it exits)."""
 
-    def __init__(self, client: Any, project: str, period: float = 2.0) -> None:
+    def __init__(
+        self,
+        client: Any,
+        project: str,
+        period: float = 2.0,
+        engine: Engine | None = None,
+    ) -> None:
         super().__init__(name="memory-sampler", daemon=True)
         self.client, self.project, self.period = client, project, period
+        self.engine = engine or COMPOSE
         self.peaks: dict[str, dict[str, Any]] = {}
         self._halt = threading.Event()
 
@@ -155,14 +162,15 @@ class MemorySampler(threading.Thread):
 
     def sample(self) -> None:
         try:
-            cs = self.client.containers.list(filters={"label": f"{PROJECT}={self.project}"})
+            cs = self.client.containers.list(filters={"label": self.engine.label(self.project)})
         except Exception:  # noqa: BLE001
             return
         for c in cs:
             b = peak_memory_bytes(c)
             if b is None:
                 continue
-            rec = self.peaks.setdefault(c.name, {"service": c.labels.get(SERVICE, "?"), "peak": 0})
+            svc = self.engine.service(c, self.project)
+            rec = self.peaks.setdefault(c.name, {"service": svc, "peak": 0})
             rec["peak"] = max(rec["peak"], b)
 
     def stop(self) -> None:
@@ -205,6 +213,8 @@ def swarm_env(a: argparse.Namespace, run: str, faults_in_container: str | None) 
         "SWARM_JOIN_TIMEOUT": repr(a.join_timeout),
         "SWARM_FAULT_BACKEND": "docker" if faults_in_container else "auto",
     }
+    if getattr(a, "agents_per_container", 1) > 1:  # the agents' (compose.yaml passes it)
+        env["SWARM_PROCESSES"] = str(a.agents_per_container)
     if a.comm_range is not None:
         env["SWARM_COMM_RANGE"] = repr(a.comm_range)
     if a.window is not None:
@@ -252,11 +262,14 @@ def follow_log(path: Path, pos: int) -> tuple[list[dict[str, Any]], int]:
     return recs, pos + end
 
 
-def _service_container(client: Any, project: str, service: str, timeout: float = 60.0) -> Any:
+def _service_container(
+    client: Any, project: str, service: str, timeout: float = 60.0, engine: Engine | None = None
+) -> Any:
+    eng = engine or COMPOSE
     deadline = time.monotonic() + timeout
-    labels = [f"{PROJECT}={project}", f"{SERVICE}={service}"]
     while True:
-        cs = client.containers.list(all=True, filters={"label": labels})
+        cs = client.containers.list(all=True, filters={"label": eng.label(project)})
+        cs = [c for c in cs if eng.service(c, project) == service]
         if cs:
             return cs[0]
         if time.monotonic() > deadline:
@@ -264,11 +277,18 @@ def _service_container(client: Any, project: str, service: str, timeout: float =
         time.sleep(0.5)
 
 
-def _wait_exit(client: Any, project: str, services: tuple[str, ...], timeout: float) -> None:
+def _wait_exit(
+    client: Any,
+    project: str,
+    services: tuple[str, ...],
+    timeout: float,
+    engine: Engine | None = None,
+) -> None:
+    eng = engine or COMPOSE
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        cs = client.containers.list(filters={"label": f"{PROJECT}={project}"})
-        if not [c for c in cs if c.labels.get(SERVICE) in services]:
+        cs = client.containers.list(filters={"label": eng.label(project)})
+        if not [c for c in cs if eng.service(c, project) in services]:
             return
         time.sleep(0.5)
 
@@ -300,6 +320,11 @@ def _memory_summary(peaks: dict[str, dict[str, Any]]) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- a project
+
+
+def site_a_robots(robots: int) -> int:
+    """How many of the robots site A holds with two sites: half, rounded up."""
+    return (robots + 1) // 2
 
 
 def prepare_out(out: Path, schedule: Path | None) -> Path | None:
@@ -334,6 +359,8 @@ class Project:
     image: str
     sample_period: float
     secrets: ComposeSecrets | None = None  # None: no authentication (--insecure)
+    engine: Engine = COMPOSE
+    per_container: int = 1  # robots per agent container (agent/siblings.py)
 
     def __post_init__(self) -> None:
         files = ["-f", str(self.file)]
@@ -350,7 +377,9 @@ class Project:
         }
         if self.secrets is not None:
             self.env["GBP_SWARM_SECRETS"] = str(self.secrets.folder)
-        self.sampler = MemorySampler(self.client, self.name, period=self.sample_period)
+        self.sampler = MemorySampler(
+            self.client, self.name, period=self.sample_period, engine=self.engine
+        )
         self.coordinator: Any = None
         self.t0 = time.perf_counter()
         self.up_s = self.wall_s = 0.0
@@ -367,21 +396,32 @@ class Project:
         return r
 
     def scale(self) -> list[str]:
-        """The agents of each site: all of them on one, half (rounded up) on site A of two."""
+        """The agent containers of each site: all of them on one, half (rounded up) of the
+        robots on site A of two; ``per_container`` robots in each."""
+        k = self.per_container
         if self.sites == 1:
-            return ["--scale", f"agent={self.robots}"]
-        na = (self.robots + 1) // 2
-        return ["--scale", f"agent_a={na}", "--scale", f"agent_b={self.robots - na}"]
+            return ["--scale", f"agent={self.robots // k}"]
+        na = site_a_robots(self.robots)
+        return ["--scale", f"agent_a={na // k}", "--scale", f"agent_b={(self.robots - na) // k}"]
 
     def up(self) -> None:
         """Start every service; sample memory from now on."""
         self.dc("up", "-d", "--no-build", "--remove-orphans", *self.scale())
         if self.secrets is not None:
-            placement = hand_out(self.client, self.name, self.secrets, self.robots)
-            write_placement(self.out, placement)
+            self.hand_out()
         self.up_s = time.perf_counter() - self.t0
         self.sampler.start()
-        self.coordinator = _service_container(self.client, self.name, "coordinator")
+        self.coordinator = _service_container(
+            self.client, self.name, "coordinator", engine=self.engine
+        )
+
+    def hand_out(self) -> None:
+        """Each robot's credentials into its agent container; the placement written."""
+        assert self.secrets is not None
+        placement = hand_out(
+            self.client, self.name, self.secrets, self.robots, self.engine, self.per_container
+        )
+        write_placement(self.out, placement)
 
     def follow(self, on_record: Callable[[dict[str, Any]], None], timeout: float) -> None:
         """Pass each new line of the coordinator's log to ``on_record`` until its container
@@ -408,20 +448,25 @@ class Project:
         self.wall_s = time.perf_counter() - self.t0
         self.sampler.stop()
         # give the agents a moment to write their bye and exit
-        _wait_exit(self.client, self.name, ("agent", "agent_a", "agent_b"), 20.0)
+        _wait_exit(self.client, self.name, ("agent", "agent_a", "agent_b"), 20.0, self.engine)
         self.sampler.sample()
-        logs = self.dc("logs", "--no-color", check=False, timeout=120)
-        (self.out / "compose.log").write_text(logs.stdout or "")
+        output = self.output()
+        (self.out / "compose.log").write_text(output)
         if code != 0 or not (self.out / "results.json").exists():
-            tail = "\n".join((logs.stdout or "").splitlines()[-40:])
+            tail = "\n".join(output.splitlines()[-40:])
             raise ComposeError(f"the coordinator exited with code {code}; last output:\n{tail}")
         from coordinator.runtime.launcher import agent_peak_memory
 
         res = json.loads((self.out / "results.json").read_text())
         mem = _memory_summary(self.sampler.peaks)
+        agents = mem["by_service"].get("agent")
+        if agents:  # the agent containers' peaks over the robots they held
+            mem["per_robot_mb"] = round(agents["total_mb"] / self.robots, 1)
+            mem["robots_per_container"] = self.per_container
         rss = agent_peak_memory(self.out / "logs")  # the agents' own ru_maxrss (bye events)
         mem["agent_process_rss_mb"] = {k: round(v, 1) for k, v in rss.items()}
         res["compose"] = {
+            "engine": self.engine.name,
             "project": self.name,
             "sites": self.sites,
             "image": self.image,
@@ -442,6 +487,10 @@ class Project:
         }
         (self.out / "results.json").write_text(json.dumps(res, indent=1))
         return res
+
+    def output(self) -> str:
+        """Every container's output (``docker compose logs``)."""
+        return self.dc("logs", "--no-color", check=False, timeout=120).stdout or ""
 
     def close(self, keep: bool = False) -> None:
         """Stop sampling; unless ``keep``, take the project down with its volumes and

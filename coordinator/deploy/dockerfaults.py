@@ -26,8 +26,8 @@ def _iptables_script(loss: float) -> str:
     )
 
 
-def _netem_script(loss: float, delay_ms: float, jitter_ms: float) -> str:
-    if loss <= 0.0 and delay_ms <= 0.0 and jitter_ms <= 0.0:
+def _netem_script(loss: float, delay_ms: float, jitter_ms: float, rate_bps: float = 0.0) -> str:
+    if loss <= 0.0 and delay_ms <= 0.0 and jitter_ms <= 0.0 and rate_bps <= 0.0:
         body = "tc qdisc del dev $d root 2>/dev/null || true"
     else:
         args = f"delay {delay_ms:.3f}ms"
@@ -35,8 +35,35 @@ def _netem_script(loss: float, delay_ms: float, jitter_ms: float) -> str:
             args += f" {jitter_ms:.3f}ms"
         if loss > 0.0:
             args += f" loss {100.0 * loss:.4f}%"
+        if rate_bps > 0.0:
+            args += f" rate {rate_bps:.0f}bit"
         body = f"tc qdisc replace dev $d root netem {args}"
+    return _every_interface(body)
+
+
+def _every_interface(body: str) -> str:
+    """``body`` for each network interface ``$d`` of the container but loopback."""
     return f"set -e; for d in $(ls /sys/class/net); do [ $d = lo ] && continue; {body}; done"
+
+
+#: tbf's queue: what waits longer than this for tokens is dropped (TCP then backs off).
+TBF_LATENCY_MS = 100
+
+
+def tbf_burst_bytes(rate_bps: float) -> int:
+    """The bucket: 10 ms of the rate, and at least one full-size frame (1514 bytes, with
+    room); the smaller it is, the closer a short measurement comes to the rate."""
+    return max(1600, int(rate_bps / 8 / 100))
+
+
+def _tbf_script(rate_bps: float) -> str:
+    """Each interface's egress through a token bucket of ``rate_bps`` (0: none)."""
+    if rate_bps <= 0.0:
+        return _every_interface("tc qdisc del dev $d root 2>/dev/null || true")
+    return _every_interface(
+        f"tc qdisc replace dev $d root tbf rate {rate_bps:.0f}bit "
+        f"burst {tbf_burst_bytes(rate_bps)} latency {TBF_LATENCY_MS}ms"
+    )
 
 
 class DockerBackend:
@@ -58,6 +85,7 @@ class DockerBackend:
                 "Docker socket (compose mounts /var/run/docker.sock into the coordinator)"
             ) from None
         self._caps: dict[str, str | None] | None = None
+        self._rated: dict[int, bool] = {}  # robots whose containers have a tbf now
         self.placement = placement
 
     def _name(self, ident: tuple[str, int], robot: int | None) -> tuple[str, str]:
@@ -97,36 +125,64 @@ class DockerBackend:
                     "tc qdisc add dev lo root netem delay 0ms && tc qdisc del dev lo root",
                     robot,
                 )
-                self._caps = {"loss": "netem", "delay": "netem"}
+                self._caps = {"loss": "netem", "delay": "netem", "rate": "netem"}
             except FaultError:
+                self._caps = {"loss": None, "delay": None, "rate": None}
                 try:
                     self._exec(ident, "iptables -L OUTPUT -n >/dev/null", robot)
-                    self._caps = {"loss": "iptables", "delay": None}
+                    self._caps["loss"] = "iptables"
                 except FaultError:
-                    self._caps = {"loss": None, "delay": None}
+                    pass
+                try:
+                    self._exec(
+                        ident,
+                        "tc qdisc add dev lo root tbf rate 1mbit burst 1600 latency 100ms && "
+                        "tc qdisc del dev lo root",
+                        robot,
+                    )
+                    self._caps["rate"] = "tbf"
+                except FaultError:
+                    pass
         return self._caps
 
     def kernel(self) -> dict[str, str | None]:
-        return self._caps or {"loss": None, "delay": None}
+        return self._caps or {"loss": None, "delay": None, "rate": None}
 
     def check(self, kinds: set[str]) -> None:
         return None  # every kind is possible; failures at run time are logged per fault
 
     def set_kernel(
-        self, robot: int, ident: tuple[str, int], loss: float, delay_ms: float, jitter_ms: float
+        self,
+        robot: int,
+        ident: tuple[str, int],
+        loss: float,
+        delay_ms: float,
+        jitter_ms: float,
+        rate_bps: float = 0.0,
     ) -> str:
         caps = self.probe(ident, robot)
+        c = self._container(ident, robot).name
         if caps.get("loss") == "netem":
-            c = self._container(ident, robot).name
-            self._exec(ident, _netem_script(loss, delay_ms, jitter_ms), robot)
+            self._exec(ident, _netem_script(loss, delay_ms, jitter_ms, rate_bps), robot)
+            rate = f", rate {rate_bps:g} bit/s" if rate_bps > 0.0 else ""
             return (
-                f"netem in {c}: loss {100 * loss:.1f} %, delay {delay_ms:g} ms +- {jitter_ms:g} ms"
+                f"netem in {c}: loss {100 * loss:.1f} %, delay {delay_ms:g} ms +- "
+                f"{jitter_ms:g} ms{rate}"
             )
+        done = []
         if caps.get("loss") == "iptables":
-            c = self._container(ident, robot).name
             self._exec(ident, _iptables_script(loss), robot)
-            return f"iptables in {c}: egress drop {100 * loss:.1f} %"
-        raise FaultError(f"container {ident[0]}: neither netem nor iptables work (NET_ADMIN?)")
+            done.append(f"iptables in {c}: egress drop {100 * loss:.1f} %")
+        elif loss > 0.0:
+            raise FaultError(f"container {c}: neither netem nor iptables work (NET_ADMIN?)")
+        if caps.get("rate") == "tbf":
+            if rate_bps > 0.0 or self._rated.get(robot):  # set, changed or lifted
+                self._exec(ident, _tbf_script(rate_bps), robot)
+                done.append(f"tbf in {c}: egress rate {rate_bps:g} bit/s (0: none)")
+            self._rated[robot] = rate_bps > 0.0
+        elif rate_bps > 0.0:
+            raise FaultError(f"container {c}: tc tbf does not work (NET_ADMIN?)")
+        return "; ".join(done) or "none"
 
     def _thawed(self, ident: tuple[str, int], robot: int | None = None) -> Any:
         """The robot's container, unpaused if it was paused (its status as it was)."""

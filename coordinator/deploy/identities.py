@@ -33,6 +33,8 @@ from typing import Any
 
 from agent import credentials as creds
 from agent.atomic import write_atomic
+from agent.siblings import sibling_credentials
+from coordinator.deploy.engines import COMPOSE, Engine
 from protocol.access import router_user
 
 #: Where an agent container finds its credentials (compose.secure.yaml's SWARM_CREDENTIALS).
@@ -112,36 +114,46 @@ def credentials_tar(path: Path, inside: Path = IN_CONTAINER) -> bytes:
     return buf.getvalue()
 
 
-def agent_containers(client: Any, project: str, n: int, timeout: float = 120.0) -> list[Any]:
-    """The project's ``n`` agent containers in compose's container-number order (every
-    agent service: ``agent``, ``agent_a``, ``agent_b``); RuntimeError after ``timeout``."""
+def agent_containers(
+    client: Any, project: str, n: int, timeout: float = 120.0, engine: Engine = COMPOSE
+) -> list[Any]:
+    """The project's ``n`` running or exited agent containers in the order of their service
+    (``agent``, ``agent_a``, ``agent_b``) and number within it; RuntimeError after
+    ``timeout``."""
     deadline = time.monotonic() + timeout
     while True:
         found = [
             c
-            for c in client.containers.list(
-                all=True, filters={"label": f"com.docker.compose.project={project}"}
-            )
-            if c.labels.get("com.docker.compose.service", "").startswith("agent")
+            for c in client.containers.list(all=True, filters={"label": engine.label(project)})
+            if engine.service(c, project).startswith("agent")
         ]
         if len(found) >= n:
-            return sorted(
-                found,
-                key=lambda c: (
-                    c.labels.get("com.docker.compose.service", ""),
-                    int(c.labels.get("com.docker.compose.container-number", "0")),
-                ),
-            )[:n]
+            return sorted(found, key=lambda c: (engine.service(c, project), engine.number(c)))[:n]
         if time.monotonic() > deadline:
             raise RuntimeError(f"project {project}: {len(found)} of {n} agent containers")
         time.sleep(0.5)
 
 
-def hand_out(client: Any, project: str, secrets: ComposeSecrets, n: int) -> dict[int, str]:
-    """Robot i's credentials into the i-th agent container; the placement."""
+def hand_out(
+    client: Any,
+    project: str,
+    secrets: ComposeSecrets,
+    n: int,
+    engine: Engine = COMPOSE,
+    per_container: int = 1,
+) -> dict[int, str]:
+    """Robot i's credentials into the i-th agent container, or with ``per_container`` K,
+    into container i // K as its child i % K's file (:func:`agent.siblings.sibling_credentials`);
+    the placement."""
     placement: dict[int, str] = {}
-    for rid, c in enumerate(agent_containers(client, project, n)):
-        if not c.put_archive(str(IN_CONTAINER.parent.parent), credentials_tar(secrets.robot(rid))):
+    containers = agent_containers(client, project, n // per_container, engine=engine)
+    for rid in range(n):
+        c = containers[rid // per_container]
+        inside = IN_CONTAINER
+        if per_container > 1:
+            inside = sibling_credentials(IN_CONTAINER, rid % per_container)
+        tar = credentials_tar(secrets.robot(rid), inside)
+        if not c.put_archive(str(inside.parent.parent), tar):
             raise RuntimeError(f"container {c.name}: the credentials of robot {rid} not copied")
         placement[rid] = c.name
     return placement

@@ -27,7 +27,13 @@ class FaultBackend(Protocol):
     def check(self, kinds: set[str]) -> None: ...
 
     def set_kernel(
-        self, robot: int, ident: tuple[str, int], loss: float, delay_ms: float, jitter_ms: float
+        self,
+        robot: int,
+        ident: tuple[str, int],
+        loss: float,
+        delay_ms: float,
+        jitter_ms: float,
+        rate_bps: float = 0.0,
     ) -> str: ...
 
     def pause(self, robot: int, ident: tuple[str, int]) -> str: ...
@@ -45,7 +51,7 @@ class NoBackend:
     name = "none"
 
     def kernel(self) -> Caps:
-        return {"loss": None, "delay": None}
+        return {"loss": None, "delay": None, "rate": None}
 
     def check(self, kinds: set[str]) -> None:
         bad = sorted(kinds & set(CONTAINER_ACTIONS))
@@ -55,7 +61,7 @@ class NoBackend:
                 "or SWARM_FAULT_BACKEND=docker with the Docker socket mounted)"
             )
 
-    def set_kernel(self, robot, ident, loss, delay_ms, jitter_ms) -> str:  # noqa: ANN001
+    def set_kernel(self, robot, ident, loss, delay_ms, jitter_ms, rate_bps=0.0) -> str:  # noqa: ANN001
         return "none"
 
     def _no(self, robot: int, ident: tuple[str, int], what: str) -> str:
@@ -81,7 +87,7 @@ class ProcessBackend:
         self.respawn = respawn
 
     def kernel(self) -> Caps:
-        return {"loss": None, "delay": None}
+        return {"loss": None, "delay": None, "rate": None}
 
     def check(self, kinds: set[str]) -> None:
         return None
@@ -92,7 +98,7 @@ class ProcessBackend:
                 return i
         raise FaultError(f"no agent process with pid {ident[1]}")
 
-    def set_kernel(self, robot, ident, loss, delay_ms, jitter_ms) -> str:  # noqa: ANN001
+    def set_kernel(self, robot, ident, loss, delay_ms, jitter_ms, rate_bps=0.0) -> str:  # noqa: ANN001
         return "not available (processes share the host's network namespace)"
 
     def _signal(self, robot: int, ident: tuple[str, int], name: str) -> str:

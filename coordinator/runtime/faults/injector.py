@@ -17,8 +17,12 @@ from coordinator.runtime.faults.backends import FaultBackend, NoBackend
 from coordinator.runtime.faults.schedule import Fault, check_schedule, parse_fault
 
 Link = tuple[float, float, float]  # what a robot's links suffer: loss, delay_ms, jitter_ms
+#: What a robot's kernel is set to: loss, delay_ms, jitter_ms, rate_bps (0: no cap).
+Kernel = tuple[float, float, float, float]
+KERNEL_FIELDS = ("loss", "delay_ms", "jitter_ms", "rate_bps")
 Groups = tuple[tuple[int, ...], ...]
 NO_IMPAIRMENT: Link = (0.0, 0.0, 0.0)
+NO_KERNEL: Kernel = (0.0, 0.0, 0.0, 0.0)
 
 
 class Hooks(Protocol):
@@ -46,6 +50,7 @@ class Impairments:
         self.keep = [1.0] * n
         self.delay = [0.0] * n
         self.jitter = [0.0] * n
+        self.rate = [0.0] * n  # bit/s, 0: no cap
         self.link_keep: np.ndarray | None = None  # (N, N) of the links from: to: name
         self.bursts: list[P.Burst] = []
 
@@ -88,12 +93,20 @@ class Impairments:
             self.delay[r] += delay_ms
             self.jitter[r] += jitter_ms
 
+    def cap(self, robots: tuple[int, ...], bps: float) -> None:
+        for r in robots:
+            self.rate[r] = bps if self.rate[r] == 0.0 else min(self.rate[r], bps)
+
     def loss(self) -> list[float]:
         return [0.0 if k == 1.0 else 1.0 - k for k in self.keep]
 
     def by_robot(self) -> dict[int, Link]:
         loss = self.loss()
         return {r: (loss[r], self.delay[r], self.jitter[r]) for r in range(self.n)}
+
+    def kernels(self) -> dict[int, Kernel]:
+        """Per robot what its kernel is set to."""
+        return {r: (*link, self.rate[r]) for r, link in self.by_robot().items()}
 
 
 class ChannelFaults(NamedTuple):
@@ -150,7 +163,7 @@ class FaultInjector:
         self.windows: list[Window] = [Window(f) for f in faults]
         self._lock = threading.Lock()
         self._manual = 0
-        self._kernel_now: dict[int, Link] = {}
+        self._kernel_now: dict[int, Kernel] = {}
         self.caps = self.backend.kernel()  # how kernel-layer faults are made (FaultBackend)
         self._probed = not hasattr(self.backend, "probe")
         self.down: set[int] = set()  # killed or paused robots, by the schedule
@@ -265,8 +278,8 @@ class FaultInjector:
     def _apply_kernel(self, t: int, hooks: Hooks) -> None:
         if not (self.caps.get("loss") or self.caps.get("delay")):
             return
-        for r, target in self._impairments(t, "kernel").by_robot().items():
-            if self._kernel_now.get(r, NO_IMPAIRMENT) == target or r in self.down:
+        for r, target in self._impairments(t, "kernel").kernels().items():
+            if self._kernel_now.get(r, NO_KERNEL) == target or r in self.down:
                 continue
             ident = hooks.ident(r)
             if ident is None:
@@ -274,7 +287,7 @@ class FaultInjector:
             try:
                 how = self.backend.set_kernel(r, ident, *target)
                 self._kernel_now[r] = target
-                impaired = dict(zip(("loss", "delay_ms", "jitter_ms"), target, strict=True))
+                impaired = dict(zip(KERNEL_FIELDS, target, strict=True))
                 hooks.event("kernel_impairment", step=t, robot=r, **impaired, how=how)
             except Exception as e:  # noqa: BLE001
                 hooks.event("fault_error", step=t, robot=r, error=f"kernel impairment: {e}")
@@ -284,9 +297,9 @@ class FaultInjector:
         can leave), close open windows."""
         for r in list(self._kernel_now):
             ident = hooks.ident(r)
-            if ident is not None and self._kernel_now[r] != NO_IMPAIRMENT:
+            if ident is not None and self._kernel_now[r] != NO_KERNEL:
                 with contextlib.suppress(Exception):
-                    self.backend.set_kernel(r, ident, *NO_IMPAIRMENT)
+                    self.backend.set_kernel(r, ident, *NO_KERNEL)
         for w in self.windows:
             if w.open:
                 w.fault.action.finish(self, w, hooks)

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from coordinator.runtime.faults.values import (
     FaultError,
+    bitrate,
     fraction,
     groups,
     layer,
@@ -256,6 +257,39 @@ class Delay(Impairment):
         return super().kernel_missing(caps, backend)
 
 
+class Rate(Impairment):
+    """``rate: R``: each of the robots' egress capped at ``R`` (bit/s, or ``"500kbit"``,
+    ``"2mbit"``), by a token bucket in its kernel (``tc tbf``; netem's ``rate`` where the
+    kernel has netem); the kernel layer only: the channel model has no bandwidth. Faults on
+    one robot that overlap: the lowest cap holds."""
+
+    name = "rate"
+    extra = ("layer",)
+
+    def parse_value(self, entry: dict[str, Any], where: str) -> dict[str, Any]:
+        if entry.get("layer", "kernel") != "kernel":
+            raise FaultError(
+                f"{where}.layer: a rate is made in the kernel only (tc), got {entry['layer']!r}"
+            )
+        return {"rate_bps": bitrate(entry["rate"], f"{where}.rate")}
+
+    def parse(self, entry: dict[str, Any], where: str, n: int) -> dict[str, Any]:
+        return super().parse(entry, where, n) | {"layer": "kernel"}
+
+    def from_text(self, text: str) -> Any:
+        return text if text[-1:].isalpha() else float(text)
+
+    def describe(self, f: Fault) -> dict[str, Any]:
+        return {"rate_bps": f.rate_bps, "layer": f.layer}
+
+    def add(self, f: Fault, imp: Impairments) -> None:
+        imp.cap(f.robots, f.rate_bps)
+
+    def kernel(self, f: Fault, imp: Impairments, caps: Caps) -> None:
+        if caps.get("rate"):
+            self.add(f, imp)
+
+
 class Partition(FaultKind):
     """``partition: G``: groups of robots that only hear each other; one at a time."""
 
@@ -386,7 +420,17 @@ class Restart(ContainerFault):
 
 KINDS: dict[str, FaultKind] = {
     k.name: k
-    for k in (Loss(), Burst(), Delay(), Partition(), Pause(), Unpause(), Kill(), Restart())
+    for k in (
+        Loss(),
+        Burst(),
+        Delay(),
+        Rate(),
+        Partition(),
+        Pause(),
+        Unpause(),
+        Kill(),
+        Restart(),
+    )
 }
 ACTIONS = tuple(KINDS)  # the action keys of a schedule entry
 CONTAINER_ACTIONS = tuple(name for name, k in KINDS.items() if k.container)

@@ -33,6 +33,7 @@ class Fault:
     loss_good: float = 0.0  # ... and in the good one
     delay_ms: float = 0.0
     jitter_ms: float = 0.0
+    rate_bps: float = 0.0  # a bandwidth cap [bit/s]
     layer: str = "both"
     groups: tuple[tuple[int, ...], ...] = ()
     wait: bool = True

@@ -67,6 +67,30 @@ def millis(v: Any, where: str) -> float:
     return ms
 
 
+_RATE = re.compile(r"^([0-9]*\.?[0-9]+(?:[eE][+-]?[0-9]+)?)\s*(bit|kbit|mbit|gbit)(?:/s)?$", re.I)
+_RATE_UNITS = {"bit": 1.0, "kbit": 1e3, "mbit": 1e6, "gbit": 1e9}
+#: What tc's token bucket can hold to (its rate is a 32-bit byte count per second).
+MIN_RATE_BPS, MAX_RATE_BPS = 8e3, 3.2e10
+
+
+def bitrate(v: Any, where: str) -> float:
+    """A rate in bit/s: a number of bit/s, or ``"500kbit"``, ``"2mbit"``, ``"1gbit"``
+    (decimal prefixes, as tc's), between 8 kbit/s and 32 Gbit/s."""
+    if isinstance(v, bool):
+        raise FaultError(f"{where}: {v!r} is not a rate in bit/s")
+    if isinstance(v, int | float):
+        bps = float(v)
+    elif isinstance(v, str) and (m := _RATE.match(v.strip())) is not None:
+        bps = float(m.group(1)) * _RATE_UNITS[m.group(2).lower()]
+    else:
+        raise FaultError(f"{where}: {v!r} is not a rate (e.g. 500000, '500kbit' or '2mbit')")
+    if not MIN_RATE_BPS <= bps <= MAX_RATE_BPS:
+        raise FaultError(
+            f"{where}: must be between {MIN_RATE_BPS:g} and {MAX_RATE_BPS:g} bit/s, got {v!r}"
+        )
+    return bps
+
+
 def fraction(v: Any, where: str) -> float:
     """A loss: a fraction 0..1, the one unit of every loss (``--comm-loss``, schedules,
     ``swarm fault``); a percentage (``"25%"``, or a number above 1) is refused."""
