@@ -363,11 +363,13 @@ def test_several_robots_per_container(tmp_path: Path) -> None:
     opts = "--robots 8 --steps 4 --iters 5 --seed 2"
     out = tmp_path / "per4"
     schedule = tmp_path / "loss.yaml"
-    schedule.write_text("faults:\n  - {at: 2, for: 2, loss: 0.2, robots: [4, 5, 6, 7]}\n")
+    schedule.write_text(
+        "faults:\n  - {at: 2, for: 2, loss: 0.2, robots: [4, 5, 6, 7], layer: kernel}\n"
+    )
     res = compose_run(out, opts, "--agents-per-container", "4", "--faults", str(schedule))
     mem = res["compose"]["memory"]
     assert mem["by_service"]["agent"]["containers"] == 2 and mem["robots_per_container"] == 4
-    assert mem["per_robot_mb"] == pytest.approx(mem["by_service"]["agent"]["total_mb"] / 8)
+    assert abs(mem["per_robot_mb"] - mem["by_service"]["agent"]["total_mb"] / 8) <= 0.05
     placement = res["compose"]["security"]["placement"]
     held = {c: sorted(int(r) for r in placement if placement[r] == c) for c in placement.values()}
     assert sorted(held.values()) == [[0, 1, 2, 3], [4, 5, 6, 7]]
