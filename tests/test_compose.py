@@ -388,3 +388,86 @@ def test_several_robots_per_container(tmp_path: Path) -> None:
     ref = json.loads((ref_out / "results.json").read_text())
     assert res["final"] == ref["final"] and res["history"] == ref["history"]
     assert leftovers(res["compose"]["project"]) == []
+
+
+def backbone_rx(container, network: str) -> int:
+    """The bytes ``container`` received on its interface of ``network``, by its kernel."""
+    container.reload()
+    ip = container.attrs["NetworkSettings"]["Networks"][network]["IPAddress"]
+    out = container.exec_run(["ip", "-o", "-4", "addr"]).output.decode()
+    (dev,) = [x.split()[1] for x in out.splitlines() if f" {ip}/" in x]
+    return int(container.exec_run(["cat", f"/sys/class/net/{dev}/statistics/rx_bytes"]).output)
+
+
+@requires_docker
+def test_a_cut_between_two_sites_stops_their_routers_traffic_until_it_heals(
+    tmp_path: Path,
+) -> None:
+    """`cut: [2, 3]` on an authenticated two-site run (robots 0, 1 at site a with the
+    coordinator, 2, 3 at site b): site b's router is taken off the backbone for real. From
+    the routers' seeing the link go to the heal, site a's router receives no byte on the
+    backbone (its kernel's counter), site b's robots do not iterate while site a's do, and
+    after the heal the link carries traffic again, site b's robots are back and the run
+    completes."""
+    import threading
+    import time
+
+    import docker
+
+    client = docker.from_env()
+    out, project = tmp_path / "cut", "gbp-cut"
+    schedule = tmp_path / "cut.yaml"
+    schedule.write_text("faults:\n  - {at: 3, for: 4, cut: [2, 3]}\n")
+    samples: list[tuple[float, int]] = []
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.is_set():
+            try:
+                flt = {"label": [f"com.docker.compose.project={project}",
+                                 "com.docker.compose.service=router_a"]}  # fmt: skip
+                (ra,) = client.containers.list(filters=flt)
+                while not stop.is_set():
+                    samples.append((time.time(), backbone_rx(ra, f"{project}_backbone")))
+                    time.sleep(0.05)
+            except Exception:  # noqa: BLE001 - not up yet
+                time.sleep(0.2)
+
+    t = threading.Thread(target=sample, daemon=True)
+    t.start()
+    try:
+        res = compose_run(
+            out,
+            "--robots 4 --steps 9 --iters 10 --seed 3 --sites 2",
+            "--project", project, "--faults", str(schedule),
+        )  # fmt: skip
+    finally:
+        stop.set()
+        t.join(10)
+    (cut,) = res["faults"]
+    assert cut["how"]["cut"] == f"docker network disconnect {project}_backbone {project}_router_b_1"
+    assert cut["how"]["heal"] == f"docker network connect {project}_backbone {project}_router_b_1"
+    assert not cut.get("errors"), cut
+    coord = [json.loads(x) for x in (out / "coordinator.jsonl").read_text().splitlines()]
+    (applied,) = [e for e in coord if e["event"] == "fault_applied"]
+    (healed,) = [e for e in coord if e["event"] == "cut_healed"]
+    (lifted,) = [e for e in coord if e["event"] == "fault_lifted"]
+    assert applied["fields"]["gone"] == {"2": True, "3": True}
+    assert lifted["fields"]["rejoined"] == {"2": True, "3": True}
+    during = [n for ts, n in samples if applied["time"] < ts < healed["time"]]
+    after = [n for ts, n in samples if ts > lifted["time"]]
+    assert len(during) >= 3 and during[-1] == during[0], during  # not a byte received
+    assert after and after[-1] > during[-1]  # the link is back
+    # site b's robots sat the cut out; site a's went on
+    iters = {
+        recs[-1]["fields"]["robot"]: {
+            e["fields"]["step"] for e in recs if e["event"] == "iteration"
+        }
+        for recs in agent_logs(out)
+    }
+    for r in (0, 1):
+        assert {3, 4, 5, 6} <= iters[r]
+    for r in (2, 3):
+        assert not iters[r] & {3, 4, 5, 6} and {1, 2, 7, 8, 9} <= iters[r], iters[r]
+    assert res["complete"] is True and sorted(res["per_robot_final"]) == ["0", "1", "2", "3"]
+    assert leftovers(project) == []

@@ -192,6 +192,59 @@ def test_channel_state_by_step() -> None:
     assert inj.channel(6) == (None, [0.0] * 4, {}, None, [])
 
 
+def test_a_cut_partitions_its_robots_from_the_rest_and_needs_two_sites(tmp_path: Path) -> None:
+    from coordinator.runtime.faults.injector import Impairments
+    from coordinator.runtime.faults.kinds import KINDS
+
+    (cut, part) = parse_schedule(
+        [{"at": 3, "for": 2, "cut": [4, 5, 6, 7]}, {"at": 3, "partition": "0,1|4,5"}], N, STEPS
+    )
+    assert (cut.robots, cut.end, cut.timeout_s, cut.action.container) == (
+        (4, 5, 6, 7),
+        5,
+        120,
+        True,
+    )
+    imp = Impairments(N)
+    KINDS["cut"].channel(cut, imp, {})
+    assert imp.groups == ((4, 5, 6, 7), (0, 1, 2, 3))
+    imp = Impairments(N)  # with a partition as well: each of its groups split by the cut
+    KINDS["partition"].channel(part, imp, {})
+    KINDS["cut"].channel(cut, imp, {})
+    assert imp.groups == ((0, 1), (4, 5), (6, 7), (2, 3))
+    bad([{"at": 3, "cut": "all"}], r"faults\[0\]\.cut: .*all")
+    bad([{"at": 3, "cut": [4], "timeout": 0}], r"faults\[0\]\.timeout: must be a number of")
+    bad(
+        [{"at": 3, "for": 3, "cut": [4]}, {"at": 4, "cut": [5]}],
+        r"faults\[1\]\.cut: overlaps faults\[0\]",
+    )
+    # swarm run has one router: refused at start, naming the kind
+    p = tmp_path / "f.yaml"
+    p.write_text("faults:\n  - {at: 2, for: 1, cut: [2, 3]}\n")
+    r = swarm(
+        "run", "--robots", "4", "--steps", "3", "--faults", str(p), "--out", str(tmp_path / "o")
+    )
+    assert r.returncode == 2 and "cut: swarm run has one router and one site" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize(
+    "options,cut,match",
+    [
+        ("--robots 4", "[2, 3]", r"faults\[0\]\.cut: a cut needs two sites \(--sites 2\)"),
+        ("--robots 4 --sites 2 --insecure", "[2, 3]", r"faults\[0\]\.cut: with --insecure"),
+        ("--robots 5 --sites 2", "[2, 3, 4]", r"\[2, 3, 4\] is not site b's robots \[3, 4\]"),
+    ],
+)
+def test_compose_run_refuses_cuts_it_cannot_make(
+    tmp_path: Path, options: str, cut: str, match: str
+) -> None:
+    p = tmp_path / "f.yaml"
+    p.write_text(f"faults:\n  - {{at: 2, for: 1, cut: {cut}}}\n")
+    r = swarm("compose-run", *options.split(), "--faults", str(p), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and __import__("re").search(match, r.stderr), r.stderr
+    assert not (tmp_path / "o").exists()
+
+
 def test_a_loss_on_some_links_one_direction() -> None:
     """``from:``/``to:``: the links from those robots to those, one direction, combined
     with each other independently; nothing on the robots' other links."""

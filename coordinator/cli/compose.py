@@ -199,6 +199,7 @@ def check_settings(a: argparse.Namespace) -> Settings:
         raise options.ConfigError(f"--join-timeout: invalid value {a.join_timeout!r}")
     schedule = options.load_faults(a, cfg)
     check_per_container(a, schedule)
+    check_cuts(a, schedule)
     out = (a.out or options.default_out("compose")).resolve()
     run = run_name_of(out)
     default_file = STACK_FILE if a.engine == "swarm" else COMPOSE_FILES[a.sites]
@@ -259,6 +260,29 @@ def check_per_container(a: argparse.Namespace, schedule: list) -> None:
                     f"{sorted(held - named)} (--agents-per-container {k}), and a {f.kind} in the "
                     "kernel reaches all of them: name whole containers, or layer: channel"
                 )
+
+
+def check_cuts(a: argparse.Namespace, schedule: list) -> None:
+    """A ``cut`` takes site B's router off the link between the sites: it needs two sites,
+    the credentials (they fix which robots are at which site) and all of site B's robots,
+    ``--robots`` minus the first half (rounded up)."""
+    for f in schedule:
+        if f.kind != "cut":
+            continue
+        where = f"{f.label}.cut"
+        if a.sites != 2:
+            raise options.ConfigError(f"{where}: a cut needs two sites (--sites 2)")
+        if a.insecure:
+            raise options.ConfigError(
+                f"{where}: with --insecure robots take ids as they join, so no one knows "
+                "which site holds which: a cut needs the credentials"
+            )
+        site_b = list(range(site_a_robots(a.robots), a.robots))
+        if sorted(f.robots) != site_b:
+            raise options.ConfigError(
+                f"{where}: {sorted(f.robots)} is not site b's robots {site_b} (site a, the "
+                "coordinator's, holds the first half of --robots, rounded up)"
+            )
 
 
 @contextlib.contextmanager

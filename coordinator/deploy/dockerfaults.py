@@ -184,6 +184,56 @@ class DockerBackend:
             raise FaultError(f"container {c}: tc tbf does not work (NET_ADMIN?)")
         return "; ".join(done) or "none"
 
+    def _site_router(self, robots: tuple[int, ...]) -> tuple[Any, Any, str]:
+        """The router container, the backbone network and the name of the site that holds
+        exactly ``robots`` (by the placement and the containers' compose services); a site
+        other than the coordinator's (``a``)."""
+        from coordinator.deploy.engines import PROJECT, SERVICE
+        from coordinator.deploy.identities import read_placement
+
+        where = read_placement(self.placement) if self.placement is not None else None
+        if not where:
+            raise FaultError(
+                "cut: no placement of robots in containers (swarm compose-run --sites 2 "
+                "writes it when it hands out the credentials; --insecure has none)"
+            )
+        service = {
+            r: self.client.containers.get(name).labels.get(SERVICE, "?")
+            for r, name in where.items()
+        }
+        sites = sorted({service[r] for r in robots if r in service})
+        if len(sites) != 1 or not sites[0].startswith("agent_"):
+            raise FaultError(f"cut: robots {list(robots)} are not one site's (services {sites})")
+        site = sites[0].removeprefix("agent_")
+        held = sorted(r for r, s in service.items() if s == sites[0])
+        if held != sorted(robots):
+            raise FaultError(f"cut: site {site} holds robots {held}, not {sorted(robots)}")
+        if site == "a":
+            raise FaultError("cut: site a is the coordinator's; cut the other site")
+        project = self.client.containers.get(where[robots[0]]).labels[PROJECT]
+        flt = {"label": [f"{PROJECT}={project}", f"{SERVICE}=router_{site}"]}
+        routers = self.client.containers.list(all=True, filters=flt)
+        if not routers:
+            raise FaultError(f"cut: project {project} has no router_{site} container")
+        return routers[0], self.client.networks.get(f"{project}_backbone"), site
+
+    def cut(self, robots: tuple[int, ...]) -> str:
+        """Site ``robots``'s router off the backbone: no byte between the sites' routers."""
+        router, net, site = self._site_router(robots)
+        net.disconnect(router, force=True)
+        return f"docker network disconnect {net.name} {router.name}"
+
+    def heal(self, robots: tuple[int, ...]) -> str:
+        """Site ``robots``'s router back on the backbone, under its name in its certificate."""
+        from protocol.access import router_user
+
+        router, net, site = self._site_router(robots)
+        net.reload()
+        if router.id in {c.id for c in net.containers}:
+            return f"{router.name} is on {net.name}"
+        net.connect(router, aliases=[router_user(ord(site) - ord("a"))])
+        return f"docker network connect {net.name} {router.name}"
+
     def _thawed(self, ident: tuple[str, int], robot: int | None = None) -> Any:
         """The robot's container, unpaused if it was paused (its status as it was)."""
         c = self._container(ident, robot)

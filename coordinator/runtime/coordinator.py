@@ -479,8 +479,16 @@ class Coordinator:
             self._catch_up(robot)
 
     def wait_alive(self, robot: int, timeout_s: float) -> bool:
+        return self._wait_liveliness(robot, True, timeout_s)
+
+    def wait_gone(self, robot: int, timeout_s: float) -> bool:
+        return self._wait_liveliness(robot, False, timeout_s)
+
+    def _wait_liveliness(self, robot: int, alive: bool, timeout_s: float) -> bool:
+        """Record reports until robot ``robot``'s token is (``alive``) or is not; False
+        after ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
-        while not self.slots[robot].alive:
+        while self.slots[robot].alive != alive:
             if time.monotonic() > deadline:
                 return False
             try:

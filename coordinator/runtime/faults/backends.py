@@ -44,6 +44,10 @@ class FaultBackend(Protocol):
 
     def restart(self, robot: int, ident: tuple[str, int]) -> str: ...
 
+    def cut(self, robots: tuple[int, ...]) -> str: ...
+
+    def heal(self, robots: tuple[int, ...]) -> str: ...
+
 
 class NoBackend:
     """Channel-model faults only (no containers, no processes to act on)."""
@@ -72,6 +76,11 @@ class NoBackend:
     kill = partialmethod(_no, what="kill")
     restart = partialmethod(_no, what="restart")
 
+    def cut(self, robots: tuple[int, ...]) -> str:
+        raise FaultError("cut: not available without a fault backend")
+
+    heal = cut
+
 
 class ProcessBackend:
     """``swarm run``: the agents are child processes of this one (pause/unpause: SIGSTOP/
@@ -90,7 +99,11 @@ class ProcessBackend:
         return {"loss": None, "delay": None, "rate": None}
 
     def check(self, kinds: set[str]) -> None:
-        return None
+        if "cut" in kinds:
+            raise FaultError(
+                "cut: swarm run has one router and one site; a cut needs two sites "
+                "(swarm compose-run --sites 2)"
+            )
 
     def _slot(self, ident: tuple[str, int]) -> int:
         for i, p in enumerate(self.procs):
@@ -127,3 +140,8 @@ class ProcessBackend:
                 p.wait()
         self.procs[i] = self.respawn(i)
         return f"new process pid {self.procs[i].pid} (slot {i})"
+
+    def cut(self, robots: tuple[int, ...]) -> str:
+        raise FaultError("cut: not available in swarm run (one router)")
+
+    heal = cut

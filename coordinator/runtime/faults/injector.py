@@ -36,6 +36,8 @@ class Hooks(Protocol):
 
     def wait_alive(self, robot: int, timeout_s: float) -> bool: ...
 
+    def wait_gone(self, robot: int, timeout_s: float) -> bool: ...
+
     def event(self, kind: str, **fields: Any) -> None: ...
 
 
@@ -243,7 +245,7 @@ class FaultInjector:
         w.lifted_step = t
         hooks.event("fault_lifted", step=t, **extra, **w.fault.describe())
 
-    def error(self, w: Window, t: int, hooks: Hooks, r: int, message: str) -> None:
+    def error(self, w: Window, t: int, hooks: Hooks, r: int | None, message: str) -> None:
         w.errors.append(message)
         hooks.event("fault_error", step=t, id=w.fault.label, robot=r, error=message)
 
@@ -276,7 +278,7 @@ class FaultInjector:
 
     # -------------------------------------------------------------- the kernel layer
     def _apply_kernel(self, t: int, hooks: Hooks) -> None:
-        if not (self.caps.get("loss") or self.caps.get("delay")):
+        if not any(self.caps.get(k) for k in ("loss", "delay", "rate")):
             return
         for r, target in self._impairments(t, "kernel").kernels().items():
             if self._kernel_now.get(r, NO_KERNEL) == target or r in self.down:

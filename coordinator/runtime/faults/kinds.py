@@ -392,6 +392,82 @@ class Kill(ContainerFault):
         start(inj, w, t, hooks, wait=True, timeout_s=120.0, lift=True)
 
 
+class Cut(ContainerFault):
+    """``cut: R``: the robots R of one site are cut off from the coordinator's site for
+    real: the backend takes their site's router off the link between the sites' routers
+    (``docker network disconnect`` of the backbone), and gives it back when the fault ends.
+    While cut, R are left out of the lockstep (the coordinator cannot reach them) and the
+    channel model partitions them from the rest; when it ends the run waits until their
+    liveliness is back through the routers (``timeout:``, default 120 s) and sends them the
+    sensing they missed. One cut at a time. The run holds at both ends until the routers
+    have seen the link go (their session lease) and come back."""
+
+    name = "cut"
+    exclusive = True
+    extra = ("timeout",)
+
+    def parse(self, entry: dict[str, Any], where: str, n: int) -> dict[str, Any]:
+        robots = robot_list(entry["cut"], f"{where}.cut", n, allow_all=False)
+        to = entry.get("timeout", 120.0)
+        if isinstance(to, bool) or not isinstance(to, int | float) or not to > 0:
+            raise FaultError(f"{where}.timeout: must be a number of seconds > 0, got {to!r}")
+        return {"robots": robots, "timeout_s": float(to)}
+
+    def describe(self, f: Fault) -> dict[str, Any]:
+        return {"timeout_s": f.timeout_s}
+
+    def channel(self, f: Fault, imp: Impairments, caps: Caps) -> None:
+        cut = set(f.robots)
+        old = imp.groups or (tuple(r for r in range(imp.n)),)
+        named = {r for g in old for r in g}
+        rest = tuple(r for r in range(imp.n) if r not in named)  # the implicit group
+        groups = [
+            g
+            for grp in (*old, rest)
+            for g in (tuple(r for r in grp if r in cut), tuple(r for r in grp if r not in cut))
+            if g
+        ]
+        imp.groups = tuple(groups)
+
+    def apply(self, inj: FaultInjector, w: Window, t: int, hooks: Hooks) -> None:
+        for r in w.fault.robots:
+            hooks.suspend(r)
+            inj.down.add(r)
+        try:
+            w.how["cut"] = inj.backend.cut(w.fault.robots)
+        except Exception as e:  # noqa: BLE001 - a fault that cannot be applied is logged
+            inj.error(w, t, hooks, None, f"step {t}: cut robots {list(w.fault.robots)}: {e}")
+            inj.applied(w, t, hooks)
+            return
+        # the run goes on once the routers have seen the link go (their lease), so that
+        # "back" at the heal means back through the new link
+        gone = {r: hooks.wait_gone(r, w.fault.timeout_s) for r in w.fault.robots}
+        inj.applied(w, t, hooks, gone=gone)
+
+    def lift(self, inj: FaultInjector, w: Window, t: int, hooks: Hooks) -> None:
+        self.heal(inj, w, t, hooks)
+        back = {r: hooks.wait_alive(r, w.fault.timeout_s) for r in w.fault.robots}
+        for r in w.fault.robots:
+            inj.down.discard(r)
+            hooks.resume(r)
+        inj.lifted(w, t, hooks, rejoined=back)
+        for r, ok in back.items():
+            if not ok:
+                msg = f"step {t}: robot {r} not back within {w.fault.timeout_s:g} s of the heal"
+                inj.error(w, t, hooks, r, msg)
+
+    def heal(self, inj: FaultInjector, w: Window, t: int, hooks: Hooks) -> None:
+        try:
+            w.how["heal"] = inj.backend.heal(w.fault.robots)
+            hooks.event("cut_healed", step=t, id=w.fault.label, how=w.how["heal"])
+        except Exception as e:  # noqa: BLE001
+            inj.error(w, t, hooks, None, f"step {t}: heal robots {list(w.fault.robots)}: {e}")
+
+    def finish(self, inj: FaultInjector, w: Window, hooks: Hooks) -> None:
+        with contextlib.suppress(Exception):
+            inj.backend.heal(w.fault.robots)
+
+
 class Restart(ContainerFault):
     """``restart: R``: (re)start robots R, ending their open kills; ``wait:`` holds the run
     until they are back (``timeout:`` seconds)."""
@@ -426,6 +502,7 @@ KINDS: dict[str, FaultKind] = {
         Delay(),
         Rate(),
         Partition(),
+        Cut(),
         Pause(),
         Unpause(),
         Kill(),
