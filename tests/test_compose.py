@@ -405,10 +405,10 @@ def test_a_cut_between_two_sites_stops_their_routers_traffic_until_it_heals(
 ) -> None:
     """`cut: [2, 3]` on an authenticated two-site run (robots 0, 1 at site a with the
     coordinator, 2, 3 at site b): site b's router is taken off the backbone for real. From
-    the routers' seeing the link go to the heal, site a's router receives no byte on the
-    backbone (its kernel's counter), site b's robots do not iterate while site a's do, and
-    after the heal the link carries traffic again, site b's robots are back and the run
-    completes."""
+    the cut to the heal (the run holds some 10 s for the routers' lease in between), site
+    a's router receives no byte on the backbone (its kernel's counter), site b's robots do
+    not iterate while site a's do, and after the heal the link carries traffic again, site
+    b's robots are back and the run completes."""
     import threading
     import time
 
@@ -449,12 +449,13 @@ def test_a_cut_between_two_sites_stops_their_routers_traffic_until_it_heals(
     assert cut["how"]["heal"] == f"docker network connect {project}_backbone {project}_router_b_1"
     assert not cut.get("errors"), cut
     coord = [json.loads(x) for x in (out / "coordinator.jsonl").read_text().splitlines()]
+    (made,) = [e for e in coord if e["event"] == "cut_made"]
     (applied,) = [e for e in coord if e["event"] == "fault_applied"]
     (healed,) = [e for e in coord if e["event"] == "cut_healed"]
     (lifted,) = [e for e in coord if e["event"] == "fault_lifted"]
     assert applied["fields"]["gone"] == {"2": True, "3": True}
     assert lifted["fields"]["rejoined"] == {"2": True, "3": True}
-    during = [n for ts, n in samples if applied["time"] < ts < healed["time"]]
+    during = [n for ts, n in samples if made["time"] < ts < healed["time"]]
     after = [n for ts, n in samples if ts > lifted["time"]]
     assert len(during) >= 3 and during[-1] == during[0], during  # not a byte received
     assert after and after[-1] > during[-1]  # the link is back

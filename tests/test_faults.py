@@ -705,3 +705,38 @@ def test_agent_and_coordinator_agree_on_bursts() -> None:
             agree += int(np.array_equal(want, got))
             drops += int((~want).sum())
     assert agree == 12 * n and drops > 0
+
+
+@pytest.mark.parametrize(
+    "argv,spec",
+    [
+        (["loss", "0.5", "--from", "0", "--to", "2,3"], {"loss": 0.5, "from": [0], "to": [2, 3]}),
+        (
+            ["burst", "4", "--bad-share", "0.25", "--from", "7", "--loss-good", "0.1"],
+            {"burst": 4.0, "bad_share": 0.25, "from": [7], "loss_good": 0.1},
+        ),
+        (
+            ["rate", "2mbit", "--robots", "1", "--for", "3"],
+            {"rate": "2mbit", "robots": [1], "for": 3},
+        ),
+        (["cut", "4,5"], {"cut": [4, 5]}),
+    ],
+)
+def test_swarm_fault_takes_links_bursts_rates_and_cuts(argv: list[str], spec: dict) -> None:
+    """`swarm fault KIND VALUE [options]` makes the schedule entry, which the coordinator
+    then checks as it checks a schedule's (here: parse_fault, as it does)."""
+    from coordinator.cli import parser
+    from coordinator.cli.compose import fault_spec
+    from coordinator.runtime.faults.schedule import parse_fault
+
+    a = parser()[0].parse_args(["fault", *argv])
+    assert fault_spec(a) == spec
+    f = parse_fault(spec | {"at": 2}, 0, N, STEPS)
+    assert f.kind == argv[0]
+
+
+def test_swarm_fault_names_a_bad_id_option(capsys) -> None:
+    from coordinator.cli import main
+
+    assert main(["fault", "loss", "0.5", "--from", "zero", "--run", "x"]) == 2
+    assert "--from: 'zero' is not robot ids ('1,2' or all)" in capsys.readouterr().err

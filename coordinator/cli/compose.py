@@ -133,6 +133,24 @@ def add(sub: Any) -> None:
     )
     pf.add_argument("--jitter", default=None, help="delay: jitter [ms] (default: none)")
     pf.add_argument(
+        "--from",
+        dest="frm",
+        default=None,
+        help="loss, burst: only the batches from these robots, ids '0,1' (default: all)",
+    )
+    pf.add_argument(
+        "--to", default=None, help="loss, burst: ... to these robots, ids '5' (default: all)"
+    )
+    pf.add_argument(
+        "--bad-share", type=float, default=None, help="burst: its share of bad iterations (0..1)"
+    )
+    pf.add_argument(
+        "--loss-bad", type=float, default=None, help="burst: loss in the bad state (default 1)"
+    )
+    pf.add_argument(
+        "--loss-good", type=float, default=None, help="burst: loss in the good state (default 0)"
+    )
+    pf.add_argument(
         "--layer",
         choices=list(LAYERS),
         default=None,
@@ -479,6 +497,17 @@ def save_view(a: argparse.Namespace, out: Path, console: Console) -> None:
     console.print(f"recording: {a.rerun_save} (open it with: rerun {a.rerun_save})")
 
 
+def robot_ids_option(text: str | None, option: str) -> list[int] | str | None:
+    """``'1,2'`` -> [1, 2], ``all`` as it is, None if not given; ConfigError naming
+    ``option`` if it is not a list of ids."""
+    if text is None or text == "all":
+        return text
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise options.ConfigError(f"{option}: {text!r} is not robot ids ('1,2' or all)") from None
+
+
 def fault_spec(a: argparse.Namespace) -> dict[str, Any]:
     """The schedule entry of ``swarm fault KIND VALUE [options]``."""
     if a.kind not in ACTIONS:
@@ -486,10 +515,14 @@ def fault_spec(a: argparse.Namespace) -> dict[str, Any]:
     spec: dict[str, Any] = {a.kind: KINDS[a.kind].from_text(a.value)}
     if a.kind == "loss":  # a fraction, as every loss: refused here, before anything is sent
         fraction(spec["loss"], "loss")
-    robots = a.robots
-    if robots is not None and robots != "all":
-        robots = [int(x) for x in robots.split(",") if x.strip()]
-    given = {"at": a.at, "for": a.for_, "robots": robots, "jitter": a.jitter, "layer": a.layer}
+    given: dict[str, Any] = {"at": a.at, "for": a.for_, "jitter": a.jitter, "layer": a.layer}
+    for key, option, ids in (
+        ("robots", "--robots", a.robots),
+        ("from", "--from", a.frm),
+        ("to", "--to", a.to),
+    ):
+        given[key] = robot_ids_option(ids, option)
+    given |= {"bad_share": a.bad_share, "loss_bad": a.loss_bad, "loss_good": a.loss_good}
     spec |= {k: v for k, v in given.items() if v is not None}
     if a.no_wait:
         spec["wait"] = False
@@ -508,6 +541,8 @@ def cmd_fault(a: argparse.Namespace) -> int:
 
     try:
         spec = fault_spec(a)
+    except options.ConfigError:
+        raise
     except ValueError as e:
         raise options.ConfigError(f"VALUE: {a.value!r}: {e}") from None
     connect = a.endpoints or [

@@ -435,6 +435,7 @@ class Cut(ContainerFault):
             inj.down.add(r)
         try:
             w.how["cut"] = inj.backend.cut(w.fault.robots)
+            hooks.event("cut_made", step=t, id=w.fault.label, how=w.how["cut"])
         except Exception as e:  # noqa: BLE001 - a fault that cannot be applied is logged
             inj.error(w, t, hooks, None, f"step {t}: cut robots {list(w.fault.robots)}: {e}")
             inj.applied(w, t, hooks)
