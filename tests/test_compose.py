@@ -75,6 +75,18 @@ def leftovers(project: str) -> list[str]:
     return out
 
 
+def assert_as_in_process(res: dict, opts: str, out: Path) -> None:
+    """``res`` has the metrics of ``swarm sim OPTS``, every step's and the final ones,
+    exactly."""
+    r = subprocess.run(
+        [sys.executable, "-m", "coordinator.cli", "sim", *opts.split(), "--out", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    ref = json.loads((out / "results.json").read_text())
+    assert res["final"] == ref["final"] and res["history"] == ref["history"]
+
+
 def agent_logs(out: Path) -> list[list[dict]]:
     return [
         [json.loads(x) for x in p.read_text().splitlines()]
@@ -255,14 +267,7 @@ def test_router_and_coordinator_crash_and_the_run_goes_on(tmp_path: Path) -> Non
     log = (out / "compose.log").read_text()
     assert log.count('"router_up"') == 2  # the router came back
     assert res["left"] == [] and res["rejoined"] == []
-    ref_out = tmp_path / "sim"
-    r = subprocess.run(
-        [sys.executable, "-m", "coordinator.cli", "sim", *opts.split(), "--out", str(ref_out)],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr[-2000:]
-    ref = json.loads((ref_out / "results.json").read_text())
-    assert res["final"] == ref["final"] and res["history"] == ref["history"]
+    assert_as_in_process(res, opts, tmp_path / "sim")
     assert leftovers(project) == []
 
 
@@ -336,14 +341,7 @@ def test_a_stack_on_a_swarm_runs_and_leaves_the_swarm_as_found(tmp_path: Path) -
     assert f"{stack}_router." in output and f"{stack}_coordinator." in output
 
     # the same estimates as in process
-    ref_out = tmp_path / "sim"
-    r = subprocess.run(
-        [sys.executable, "-m", "coordinator.cli", "sim", *opts.split(), "--out", str(ref_out)],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr[-2000:]
-    ref = json.loads((ref_out / "results.json").read_text())
-    assert res["final"] == ref["final"] and res["history"] == ref["history"]
+    assert_as_in_process(res, opts, tmp_path / "sim")
 
     # the Engine as it was found
     assert swarm_state() == before
@@ -379,14 +377,7 @@ def test_several_robots_per_container(tmp_path: Path) -> None:
     assert len(logs) == 8 and all(recs[-1]["event"] == "bye" for recs in logs)
     pid = {recs[-1]["fields"]["robot"]: recs[-1]["pid"] for recs in logs}
     assert all(len({pid[r] for r in robots}) == 4 for robots in held.values())  # 4 processes
-    ref_out = tmp_path / "sim"
-    r = subprocess.run(
-        [sys.executable, "-m", "coordinator.cli", "sim", *opts.split(), "--out", str(ref_out)],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr[-2000:]
-    ref = json.loads((ref_out / "results.json").read_text())
-    assert res["final"] == ref["final"] and res["history"] == ref["history"]
+    assert_as_in_process(res, opts, tmp_path / "sim")
     assert leftovers(res["compose"]["project"]) == []
 
 
