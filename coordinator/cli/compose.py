@@ -142,13 +142,22 @@ def add(sub: Any) -> None:
         "--to", default=None, help="loss, burst: ... to these robots, ids '5' (default: all)"
     )
     pf.add_argument(
-        "--bad-share", type=float, default=None, help="burst: its share of bad iterations (0..1)"
+        "--bad-share",
+        type=float,
+        default=None,
+        help="burst: its share of bad iterations [fraction 0..1]",
     )
     pf.add_argument(
-        "--loss-bad", type=float, default=None, help="burst: loss in the bad state (default 1)"
+        "--loss-bad",
+        type=float,
+        default=None,
+        help="burst: loss in the bad state [fraction 0..1] (default: 1)",
     )
     pf.add_argument(
-        "--loss-good", type=float, default=None, help="burst: loss in the good state (default 0)"
+        "--loss-good",
+        type=float,
+        default=None,
+        help="burst: loss in the good state [fraction 0..1] (default: 0)",
     )
     pf.add_argument(
         "--layer",
