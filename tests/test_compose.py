@@ -436,8 +436,10 @@ def test_a_cut_between_two_sites_stops_their_routers_traffic_until_it_heals(
         stop.set()
         t.join(10)
     (cut,) = res["faults"]
-    assert cut["how"]["cut"] == f"docker network disconnect {project}_backbone {project}_router_b_1"
-    assert cut["how"]["heal"] == f"docker network connect {project}_backbone {project}_router_b_1"
+    router_b = cut["how"]["cut"].rsplit(" ", 1)[1]  # compose's name
+    assert "router_b" in router_b, cut["how"]
+    assert cut["how"]["cut"] == f"docker network disconnect {project}_backbone {router_b}"
+    assert cut["how"]["heal"] == f"docker network connect {project}_backbone {router_b}"
     assert not cut.get("errors"), cut
     coord = [json.loads(x) for x in (out / "coordinator.jsonl").read_text().splitlines()]
     (made,) = [e for e in coord if e["event"] == "cut_made"]
