@@ -32,13 +32,14 @@ from coordinator.deploy.compose import (
     docker_client,
     prepare_out,
     run_name_of,
-    site_a_robots,
+    site_shares,
     swarm_env,
 )
 from coordinator.deploy.identities import make_secrets
 from coordinator.deploy.stack import STACK_FILE, Stack, SwarmMode, stack_command, swarm_mode
 from coordinator.runs.result import print_report
 from coordinator.runtime.faults import ACTIONS, KINDS, LAYERS, FaultError
+from coordinator.runtime.faults.kinds import Impairment
 from coordinator.runtime.faults.values import fraction
 
 
@@ -254,23 +255,19 @@ def check_per_container(a: argparse.Namespace, schedule: list) -> None:
             f"--agents-per-container: {k} with --engine swarm is not built (a stack's "
             "replicas are its robots)"
         )
-    shares = [a.robots] if a.sites == 1 else [site_a_robots(a.robots)]
-    if a.sites == 2:
-        shares.append(a.robots - shares[0])
+    shares = site_shares(a.robots, a.sites)
     if any(n % k for n in shares):
         raise options.ConfigError(
             f"--agents-per-container: {k} does not divide the robots of each site {shares} "
             f"(--robots {a.robots}, --sites {a.sites})"
         )
     for f in schedule:
-        act = f.action
-        if act.container:
+        if f.action.container:
             raise options.ConfigError(
                 f"{f.label}.{f.kind}: a {f.kind} acts on a whole container, which holds "
                 f"{k} robots here (--agents-per-container {k}): use 1 to {f.kind} one robot"
             )
-        kernel = f.layer in ("kernel", "both") and f.kind in ("loss", "delay", "rate")
-        if not kernel:
+        if not (isinstance(f.action, Impairment) and f.layer in ("kernel", "both")):
             continue
         if a.insecure:
             raise options.ConfigError(
@@ -304,7 +301,7 @@ def check_cuts(a: argparse.Namespace, schedule: list) -> None:
                 f"{where}: with --insecure robots take ids as they join, so no one knows "
                 "which site holds which: a cut needs the credentials"
             )
-        site_b = list(range(site_a_robots(a.robots), a.robots))
+        site_b = list(range(site_shares(a.robots, 2)[0], a.robots))
         if sorted(f.robots) != site_b:
             raise options.ConfigError(
                 f"{where}: {sorted(f.robots)} is not site b's robots {site_b} (site a, the "
@@ -396,11 +393,9 @@ def cmd_compose_run(a: argparse.Namespace) -> int:
             f"credentials: {secrets.folder} (swarm fault: --credentials {secrets.operator})"
         )
     kind = Stack if a.engine == "swarm" else Project
-    swarm_modes: list[SwarmMode] = []
+    mode: SwarmMode | None = None
     try:
         with interrupts(), engine_mode(a.engine, client, console.print, a.keep) as mode:
-            if mode is not None:
-                swarm_modes.append(mode)
             project = kind(
                 command,
                 s.file,
@@ -418,8 +413,8 @@ def cmd_compose_run(a: argparse.Namespace) -> int:
             )
             return run_project(a, s, project, t_build, console)
     finally:
-        for m in swarm_modes:  # after the swarm was left (or kept, with --keep)
-            record_swarm(s.out, m, keep=a.keep)
+        if mode is not None:  # after the swarm was left (or kept, with --keep)
+            record_swarm(s.out, mode, keep=a.keep)
 
 
 def run_project(

@@ -147,11 +147,11 @@ class MemorySampler(threading.Thread):
         client: Any,
         project: str,
         period: float = 2.0,
-        engine: Engine | None = None,
+        engine: Engine = COMPOSE,
     ) -> None:
         super().__init__(name="memory-sampler", daemon=True)
         self.client, self.project, self.period = client, project, period
-        self.engine = engine or COMPOSE
+        self.engine = engine
         self.peaks: dict[str, dict[str, Any]] = {}
         self._halt = threading.Event()
 
@@ -263,13 +263,12 @@ def follow_log(path: Path, pos: int) -> tuple[list[dict[str, Any]], int]:
 
 
 def _service_container(
-    client: Any, project: str, service: str, timeout: float = 60.0, engine: Engine | None = None
+    client: Any, project: str, service: str, timeout: float = 60.0, engine: Engine = COMPOSE
 ) -> Any:
-    eng = engine or COMPOSE
     deadline = time.monotonic() + timeout
     while True:
-        cs = client.containers.list(all=True, filters={"label": eng.label(project)})
-        cs = [c for c in cs if eng.service(c, project) == service]
+        cs = client.containers.list(all=True, filters={"label": engine.label(project)})
+        cs = [c for c in cs if engine.service(c, project) == service]
         if cs:
             return cs[0]
         if time.monotonic() > deadline:
@@ -282,13 +281,12 @@ def _wait_exit(
     project: str,
     services: tuple[str, ...],
     timeout: float,
-    engine: Engine | None = None,
+    engine: Engine = COMPOSE,
 ) -> None:
-    eng = engine or COMPOSE
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        cs = client.containers.list(filters={"label": eng.label(project)})
-        if not [c for c in cs if eng.service(c, project) in services]:
+        cs = client.containers.list(filters={"label": engine.label(project)})
+        if not [c for c in cs if engine.service(c, project) in services]:
             return
         time.sleep(0.5)
 
@@ -322,9 +320,13 @@ def _memory_summary(peaks: dict[str, dict[str, Any]]) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- a project
 
 
-def site_a_robots(robots: int) -> int:
-    """How many of the robots site A holds with two sites: half, rounded up."""
-    return (robots + 1) // 2
+def site_shares(robots: int, sites: int) -> list[int]:
+    """How many robots each site holds: all of them with one site; with two, half (rounded
+    up) on site A, the first ids, the rest on site B."""
+    if sites == 1:
+        return [robots]
+    na = (robots + 1) // 2
+    return [na, robots - na]
 
 
 def prepare_out(out: Path, schedule: Path | None) -> Path | None:
@@ -398,11 +400,12 @@ class Project:
     def scale(self) -> list[str]:
         """The agent containers of each site: all of them on one, half (rounded up) of the
         robots on site A of two; ``per_container`` robots in each."""
-        k = self.per_container
-        if self.sites == 1:
-            return ["--scale", f"agent={self.robots // k}"]
-        na = site_a_robots(self.robots)
-        return ["--scale", f"agent_a={na // k}", "--scale", f"agent_b={(self.robots - na) // k}"]
+        shares = site_shares(self.robots, self.sites)
+        services = ["agent"] if self.sites == 1 else ["agent_a", "agent_b"]
+        out: list[str] = []
+        for svc, n in zip(services, shares, strict=True):
+            out += ["--scale", f"{svc}={n // self.per_container}"]
+        return out
 
     def up(self) -> None:
         """Start every service; sample memory from now on."""

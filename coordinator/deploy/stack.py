@@ -27,7 +27,6 @@ class SwarmMode:
 
     found: str  # LocalNodeState: "inactive" or "active"
     initialised: bool = False  # this run made a one-node swarm (and leaves it at the end)
-    gwbridge_made: bool = False  # ... and the Engine made docker_gwbridge for it
     left: bool = False
     notes: list[str] = field(default_factory=list)
 
@@ -86,7 +85,6 @@ def swarm_mode(client: Any, log: Callable[[str], None], keep: bool = False) -> I
             client.swarm.leave(force=True)
             mode.left = True
             if not gw_before and _has_network(client, GWBRIDGE):
-                mode.gwbridge_made = True
                 with contextlib.suppress(Exception):
                     for n in client.networks.list(names=[GWBRIDGE]):
                         n.remove()

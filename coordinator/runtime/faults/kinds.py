@@ -15,6 +15,7 @@ from coordinator.runtime.faults.values import (
     layer,
     millis,
     robot_list,
+    seconds,
 )
 
 if TYPE_CHECKING:
@@ -408,26 +409,19 @@ class Cut(ContainerFault):
 
     def parse(self, entry: dict[str, Any], where: str, n: int) -> dict[str, Any]:
         robots = robot_list(entry["cut"], f"{where}.cut", n, allow_all=False)
-        to = entry.get("timeout", 120.0)
-        if isinstance(to, bool) or not isinstance(to, int | float) or not to > 0:
-            raise FaultError(f"{where}.timeout: must be a number of seconds > 0, got {to!r}")
-        return {"robots": robots, "timeout_s": float(to)}
+        return {"robots": robots, "timeout_s": seconds(entry.get("timeout", 120.0), where)}
 
     def describe(self, f: Fault) -> dict[str, Any]:
         return {"timeout_s": f.timeout_s}
 
     def channel(self, f: Fault, imp: Impairments, caps: Caps) -> None:
-        cut = set(f.robots)
-        old = imp.groups or (tuple(r for r in range(imp.n)),)
-        named = {r for g in old for r in g}
-        rest = tuple(r for r in range(imp.n) if r not in named)  # the implicit group
-        groups = [
-            g
-            for grp in (*old, rest)
-            for g in (tuple(r for r in grp if r in cut), tuple(r for r in grp if r not in cut))
-            if g
-        ]
-        imp.groups = tuple(groups)
+        """Every group (those of a partition, and the robots it names not) split in two:
+        the cut robots and the others."""
+        cut, groups = set(f.robots), imp.groups or ()
+        rest = tuple(r for r in range(imp.n) if all(r not in g for g in groups))
+        halves = ((tuple(r for r in g if r in cut), tuple(r for r in g if r not in cut))
+                  for g in (*groups, rest))  # fmt: skip
+        imp.groups = tuple(h for pair in halves for h in pair if h)
 
     def apply(self, inj: FaultInjector, w: Window, t: int, hooks: Hooks) -> None:
         for r in w.fault.robots:
@@ -482,10 +476,8 @@ class Restart(ContainerFault):
         w = entry.get("wait", True)
         if not isinstance(w, bool):
             raise FaultError(f"{where}.wait: must be true or false, got {w!r}")
-        to = entry.get("timeout", 120.0)
-        if isinstance(to, bool) or not isinstance(to, int | float) or not to > 0:
-            raise FaultError(f"{where}.timeout: must be a number of seconds > 0, got {to!r}")
-        return {"robots": robots, "wait": w, "timeout_s": float(to)}
+        timeout_s = seconds(entry.get("timeout", 120.0), where)
+        return {"robots": robots, "wait": w, "timeout_s": timeout_s}
 
     def describe(self, f: Fault) -> dict[str, Any]:
         return {"wait": f.wait}

@@ -91,6 +91,13 @@ def bitrate(v: Any, where: str) -> float:
     return bps
 
 
+def seconds(v: Any, where: str) -> float:
+    """A ``timeout:`` of ``where``'s entry: a number of seconds > 0."""
+    if isinstance(v, bool) or not isinstance(v, int | float) or not v > 0:
+        raise FaultError(f"{where}.timeout: must be a number of seconds > 0, got {v!r}")
+    return float(v)
+
+
 def fraction(v: Any, where: str) -> float:
     """A loss: a fraction 0..1, the one unit of every loss (``--comm-loss``, schedules,
     ``swarm fault``); a percentage (``"25%"``, or a number above 1) is refused."""
