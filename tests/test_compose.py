@@ -409,7 +409,7 @@ def test_a_cut_between_two_sites_stops_their_routers_traffic_until_it_heals(
     out, project = tmp_path / "cut", "gbp-cut"
     schedule = tmp_path / "cut.yaml"
     schedule.write_text("faults:\n  - {at: 3, for: 4, cut: [2, 3]}\n")
-    samples: list[tuple[float, int]] = []
+    samples: list[tuple[float, int, float]] = []  # (time before, rx bytes, time after)
     stop = threading.Event()
 
     def sample() -> None:
@@ -419,7 +419,9 @@ def test_a_cut_between_two_sites_stops_their_routers_traffic_until_it_heals(
                                  "com.docker.compose.service=router_a"]}  # fmt: skip
                 (ra,) = client.containers.list(filters=flt)
                 while not stop.is_set():
-                    samples.append((time.time(), backbone_rx(ra, f"{project}_backbone")))
+                    t0 = time.time()
+                    n = backbone_rx(ra, f"{project}_backbone")
+                    samples.append((t0, n, time.time()))
                     time.sleep(0.05)
             except Exception:  # noqa: BLE001 - not up yet
                 time.sleep(0.2)
@@ -448,8 +450,9 @@ def test_a_cut_between_two_sites_stops_their_routers_traffic_until_it_heals(
     (lifted,) = [e for e in coord if e["event"] == "fault_lifted"]
     assert applied["fields"]["gone"] == {"2": True, "3": True}
     assert lifted["fields"]["rejoined"] == {"2": True, "3": True}
-    during = [n for ts, n in samples if made["time"] < ts < healed["time"]]
-    after = [n for ts, n in samples if ts > lifted["time"]]
+    # a reading is of the cut if it began after the cut and ended before the heal
+    during = [n for t0, n, t1 in samples if made["time"] < t0 and t1 < healed["time"]]
+    after = [n for t0, n, _ in samples if t0 > lifted["time"]]
     assert len(during) >= 3 and during[-1] == during[0], during  # not a byte received
     assert after and after[-1] > during[-1]  # the link is back
     # site b's robots sat the cut out; site a's went on
