@@ -450,8 +450,11 @@ def test_a_cut_between_two_sites_stops_their_routers_traffic_until_it_heals(
     (lifted,) = [e for e in coord if e["event"] == "fault_lifted"]
     assert applied["fields"]["gone"] == {"2": True, "3": True}
     assert lifted["fields"]["rejoined"] == {"2": True, "3": True}
-    # a reading is of the cut if it began after the cut and ended before the heal
-    during = [n for t0, n, t1 in samples if made["time"] < t0 and t1 < healed["time"]]
+    # a reading is of the cut if it began after the cut was made and ended before the
+    # heal began (the link carries bytes while `docker network connect` is still running)
+    heal_began = healed["fields"]["began"]
+    assert made["time"] < heal_began < healed["time"], (made, healed)
+    during = [n for t0, n, t1 in samples if made["time"] < t0 and t1 < heal_began]
     after = [n for t0, n, _ in samples if t0 > lifted["time"]]
     assert len(during) >= 3 and during[-1] == during[0], during  # not a byte received
     assert after and after[-1] > during[-1]  # the link is back

@@ -5,6 +5,7 @@ and does: ``docs/design/faults.md``). Adding a kind: its class and its entry in 
 from __future__ import annotations
 
 import contextlib
+import time
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from coordinator.runtime.faults.values import (
@@ -452,9 +453,10 @@ class Cut(ContainerFault):
                 inj.error(w, t, hooks, r, msg)
 
     def heal(self, inj: FaultInjector, w: Window, t: int, hooks: Hooks) -> None:
+        began = time.time()  # the link may carry bytes before the call returns
         try:
             w.how["heal"] = inj.backend.heal(w.fault.robots)
-            hooks.event("cut_healed", step=t, id=w.fault.label, how=w.how["heal"])
+            hooks.event("cut_healed", step=t, id=w.fault.label, how=w.how["heal"], began=began)
         except Exception as e:  # noqa: BLE001
             inj.error(w, t, hooks, None, f"step {t}: heal robots {list(w.fault.robots)}: {e}")
 
