@@ -6,10 +6,11 @@ its liveliness token, then follow the coordinator's controls:
 
 - ``links``: the channel state for this step (who this robot can reach, loss, seed);
 - ``sense`` (its own key): grow the local graph with this step's measurements;
-- ``iterate`` (t, k): wait for the batches of the previous iteration named in ``expect``
-  (a timeout turns a missing one into a logged loss), store them, run one GBP iteration,
-  send one batch per neighbour, report statistics (and estimates at a step's end); an
-  ``iterate`` that does not name this robot (it is paused, or catching up) is skipped;
+- ``iterate`` (t, k to k'): for each iteration in turn, wait for the batches of the
+  previous one from the senders it names for it (a timeout turns a missing one into a
+  logged loss), store them, run one GBP iteration, send one batch per neighbour, report
+  statistics (and estimates at a step's end); no control comes between the iterations.
+  An ``iterate`` that does not name this robot (it is paused, or catching up) is skipped;
 - ``stop``: say bye and leave.
 
 With a journal directory (:mod:`agent.journal`) it records every Sense it applies and its
@@ -183,8 +184,10 @@ class Agent:
         # an Iterate asked again (lost messages, a restarted coordinator): _repeated
         self._doing: tuple[int, int] | None = None  # the iteration under way
         self._done: tuple[int, int] | None = None  # the last one reported
-        self._last_report: bytes | None = None  # its report as sent
-        self._sent: dict[tuple[int, int], list[tuple[str, bytes]]] = {}  # the last two's batches
+        # the reports as sent and the batches put, of the current step's iterations and the
+        # last of the step before (kept: HISTORY iterations)
+        self._reports: dict[tuple[int, int], bytes] = {}
+        self._sent: dict[tuple[int, int], list[tuple[str, bytes]]] = {}
         self.resent = 0  # Iterates answered again
         # whether a peer's token vanished or this session's router did (agent.linkwatch)
         self.link = RouterWatch(session) if session is not None else None
@@ -543,38 +546,50 @@ class Agent:
     def _repeated(self, t: int, k: int) -> bool:
         """Whether Iterate (t, k) is one this robot has run, or is running: the coordinator
         asks again when reports are missing (a control, a report or a batch was lost, with
-        the router; or the coordinator restarted). This robot then sends again the batches
-        of the iteration before, which the peers still waiting may lack, and, if (t, k) is
-        over, its report and the batches of (t, k) (the next iteration's input, which may
-        have been lost too); nothing is iterated twice (the bytes are the same: a peer that
-        has them keeps the first). An Iterate older than that: ignored."""
+        the router; or the coordinator restarted, its journal behind this robot). This robot
+        then sends again what it has put since: its batches from the iteration before
+        (t, k) on (the input peers still waiting may lack) and its reports from (t, k) on;
+        nothing is iterated twice (the bytes are the same: a peer that has them keeps the
+        first). An Iterate older than what it keeps (:meth:`_keep`): ignored."""
         cur = self._doing or self._done
         if cur is None or (t, k) > cur:
             return False
-        if (t, k) == cur:
-            prev = (t, k - 1) if k > 0 else (t - 1, self.iters_per_step - 1)
-            batches = list(self._sent.get(prev, []))
-            if self._doing is None:
-                batches += self._sent.get((t, k), [])
-            for key, data in batches:
-                self._put_gbp(key, data)
-            report = self._doing is None and self._last_report is not None
-            if report:
-                self.pub_state.put(self._last_report)
-            self.resent += 1
-            self.log.event(
-                "resend", robot=self.id, step=t, iteration=k, batches=len(batches), report=report
-            )
+        prev = (t, k - 1) if k > 0 else (t - 1, self.iters_per_step - 1)
+        if self._reports and (t, k) < min(self._reports):
+            return True  # older than anything kept
+        batches = [b for at in sorted(self._sent) if at >= prev for b in self._sent[at]]
+        reports = [d for at, d in sorted(self._reports.items()) if at >= (t, k)]
+        for key, data in batches:
+            self._put_gbp(key, data)
+        for data in reports:
+            self.pub_state.put(data)
+        self.resent += 1
+        self.log.event(
+            "resend", robot=self.id, step=t, iteration=k, batches=len(batches),
+            reports=len(reports),
+        )  # fmt: skip
         return True
 
+    def _keep(self, store: dict[tuple[int, int], Any]) -> None:
+        """Forget all but the last ``iters_per_step + 1`` iterations of ``store``."""
+        for old in sorted(store)[: -(self.iters_per_step + 1)]:
+            del store[old]
+
     def _iterate(self, msg: P.Iterate) -> None:
+        """Iterations ``msg.iteration`` to ``msg.last`` of step ``msg.step``, one after the
+        other, each once its expected batches are in."""
+        assert self.id is not None
+        t, k0 = msg.step, msg.iteration
+        if not msg.includes(self.id):
+            return  # left out of these iterations (paused, or not yet caught up)
+        if self._repeated(t, k0):
+            return  # asked again: its batches and reports sent again, not iterated twice
+        for k in range(k0, msg.last + 1):
+            self._iterate_one(t, k, msg.expected(self.id, k))
+
+    def _iterate_one(self, t: int, k: int, expect: list[int]) -> None:
         r = self.robot
         assert r is not None and self.id is not None
-        t, k = msg.step, msg.iteration
-        if not msg.includes(self.id):
-            return  # left out of this iteration (paused, or not yet caught up)
-        if self._repeated(t, k):
-            return  # asked again: its batches and report sent again, not iterated twice
         self._doing = (t, k)
         t0 = time.perf_counter()
         c0 = time.thread_time()
@@ -586,7 +601,7 @@ class Agent:
                 raise TimeoutError(f"no sensing for step {t} (have step {r.t})") from None
             self._dispatch(key, data)
         prev = (t, k - 1) if k > 0 else (t - 1, self.iters_per_step - 1)
-        missing = self._wait_for(prev, msg.expected(self.id))
+        missing = self._wait_for(prev, expect)
         if missing:
             self.log.event("batch_timeout", robot=self.id, step=t, iteration=k, missing=missing)
         released = self.inbox.release(prev)
@@ -625,8 +640,7 @@ class Agent:
         per_peer: dict[str, dict[str, int]] = {}
         put: list[tuple[str, bytes]] = []  # what went on the wire, to send again if asked
         self._sent[(t, k)] = put
-        for old in sorted(self._sent)[:-2]:
-            del self._sent[old]
+        self._keep(self._sent)
         for i, peer in enumerate(out.receivers):  # every neighbour, in id order
             n_msgs = out.messages[i]
             c = self.counts.setdefault(peer, PeerCounts())
@@ -706,7 +720,9 @@ class Agent:
             P.StateReport(robot=self.id, step=t, iteration=k, stats=stats, estimates=est)
         )
         self.pub_state.put(data)
-        self._last_report, self._done, self._doing = data, (t, k), None
+        self._reports[(t, k)] = data
+        self._keep(self._reports)
+        self._done, self._doing = (t, k), None
         self.view.report(r, t, k, st, final)
         if st is None:
             return

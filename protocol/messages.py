@@ -314,21 +314,25 @@ class Reach(WireModel):
 
 
 class Iterate(MessageBase):
-    """Coordinator to everyone (``ctl/iterate``): run GBP iteration ``iteration`` of ``step``.
+    """Coordinator to everyone (``ctl/iterate``): run GBP iterations ``iteration`` to
+    ``through`` (None: ``iteration`` alone) of ``step``, one after the other.
 
-    ``robots`` names every robot that takes part in this iteration (a robot the coordinator
-    left out, e.g. one that is paused or still catching up, sits it out). In lockstep robot
-    ``robots[i]`` starts only once it holds the batches of the previous iteration from every
-    robot in ``senders[sender_start[i]:sender_start[i + 1]]`` (the senders whose batches the
-    channel delivered), or a timeout turns a missing one into a logged loss. The lists are
-    stored flat (compressed rows) so that a swarm-wide broadcast decodes in O(1) Python work.
-    Build one with :meth:`of`.
+    ``robots`` names every robot that takes part (a robot the coordinator left out, e.g.
+    one that is paused or still catching up, sits them out). In lockstep robot
+    ``robots[i]`` starts iteration ``iteration + j`` only once it holds the batches of the
+    iteration before from every robot in ``senders[sender_start[r]:sender_start[r + 1]]``,
+    ``r = i * n + j`` with ``n = through - iteration + 1`` (the senders whose batches the
+    channel delivered), or a timeout turns a missing one into a logged loss; no message of
+    the coordinator comes between the iterations. The lists are stored flat (compressed
+    rows, robot-major) so that a swarm-wide broadcast decodes in O(1) Python work. Build
+    one with :meth:`of` (one iteration) or :meth:`plan` (several).
     """
 
     key = "ctl"
     kind: Literal["iterate"] = "iterate"
     step: NonNeg
     iteration: NonNeg
+    through: NonNeg | None = None
     robots: Int64Vec = Field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     sender_start: Int64Vec = Field(default_factory=lambda: np.zeros(1, dtype=np.int64))
     senders: Int64Vec = Field(default_factory=lambda: np.zeros(0, dtype=np.int64))
@@ -336,23 +340,47 @@ class Iterate(MessageBase):
     @classmethod
     def of(cls, step: int, iteration: int, expect: dict[int, list[int]]) -> Iterate:
         """From ``{robot: senders it waits for}``."""
-        robots = list(expect)
-        flat = [x for r in robots for x in expect[r]]
-        starts = np.cumsum([0] + [len(expect[r]) for r in robots])
+        return cls.plan(step, iteration, [expect])
+
+    @classmethod
+    def plan(cls, step: int, first: int, expects: list[dict[int, list[int]]]) -> Iterate:
+        """Iterations ``first`` to ``first + len(expects) - 1`` of ``step``: per iteration
+        ``{robot: senders it waits for}``, every one naming the same robots."""
+        if not expects:
+            raise ValueError("expects: at least one iteration")
+        robots = list(expects[0])
+        for j, e in enumerate(expects):
+            if list(e) != robots:
+                raise ValueError(f"expects[{j}] names robots {list(e)}, expected {robots}")
+        rows = [e[r] for r in robots for e in expects]
+        flat = [x for row in rows for x in row]
+        starts = np.cumsum([0] + [len(row) for row in rows])
         return cls(
             step=step,
-            iteration=iteration,
+            iteration=first,
+            through=first + len(expects) - 1 if len(expects) > 1 else None,
             robots=np.array(robots, dtype=np.int64),
             sender_start=starts.astype(np.int64),
             senders=np.array(flat, dtype=np.int64),
         )
 
+    @property
+    def last(self) -> int:
+        """The last iteration this message asks for."""
+        return self.iteration if self.through is None else self.through
+
+    @property
+    def iterations(self) -> int:
+        return self.last - self.iteration + 1
+
     @model_validator(mode="after")
     def _check(self) -> Iterate:
-        m, k = len(self.robots), len(self.senders)
+        if self.through is not None and self.through < self.iteration:
+            raise ValueError(f"through is {self.through}, before iteration {self.iteration}")
+        m, n, k = len(self.robots), self.iterations, len(self.senders)
         start = self.sender_start
-        if start.shape != (m + 1,):
-            raise ValueError(f"sender_start has shape {start.shape}, expected ({m + 1},)")
+        if start.shape != (m * n + 1,):
+            raise ValueError(f"sender_start has shape {start.shape}, expected ({m * n + 1},)")
         if start[0] != 0 or start[-1] != k or (np.diff(start) < 0).any():
             raise ValueError(f"sender_start must rise from 0 to {k}, got {describe(start)}")
         for name, ids in (("robots", self.robots), ("senders", self.senders)):
@@ -361,29 +389,45 @@ class Iterate(MessageBase):
         if len(np.unique(self.robots)) != m:
             raise ValueError(f"robots has duplicate ids: {self.robots.tolist()}")
         if k:
-            row = np.repeat(np.arange(m), np.diff(start))
+            row = np.repeat(np.arange(m * n), np.diff(start))
             order = np.lexsort((self.senders, row))
             r, snd = row[order], self.senders[order]
             dup = np.flatnonzero((r[1:] == r[:-1]) & (snd[1:] == snd[:-1]))
             if len(dup):
-                who = int(self.robots[r[dup[0]]])
-                raise ValueError(f"senders of robot {who} has a duplicate id {int(snd[dup[0]])}")
+                who = int(self.robots[r[dup[0]] // n])
+                at = self.iteration + int(r[dup[0]] % n)
+                raise ValueError(
+                    f"senders of robot {who} has a duplicate id {int(snd[dup[0]])} (iteration {at})"
+                )
         return self
 
-    def expected(self, robot: int) -> list[int]:
-        """The senders robot ``robot`` must wait for."""
+    def expected(self, robot: int, iteration: int | None = None) -> list[int]:
+        """The senders robot ``robot`` must wait for before ``iteration`` (None: the
+        first this message asks for)."""
+        j = 0 if iteration is None else iteration - self.iteration
+        if not 0 <= j < self.iterations:
+            raise ValueError(
+                f"iteration {iteration}: this Iterate asks for {self.iteration} to {self.last}"
+            )
         i = np.flatnonzero(self.robots == robot)
         if len(i) == 0:
             return []
-        return self.senders[self.sender_start[i[0]] : self.sender_start[i[0] + 1]].tolist()
+        r = int(i[0]) * self.iterations + j
+        return self.senders[self.sender_start[r] : self.sender_start[r + 1]].tolist()
 
     def includes(self, robot: int) -> bool:
-        """Whether robot ``robot`` takes part in this iteration."""
+        """Whether robot ``robot`` takes part in these iterations."""
         return bool((self.robots == robot).any())
 
-    def expect(self) -> dict[int, list[int]]:
-        """``{robot: senders}``, the inverse of :meth:`of`."""
-        return {int(r): self.expected(int(r)) for r in self.robots}
+    def expect(self, iteration: int | None = None) -> dict[int, list[int]]:
+        """``{robot: senders}`` of one iteration (None: the first), the inverse of
+        :meth:`of`."""
+        return {int(r): self.expected(int(r), iteration) for r in self.robots}
+
+    def sliced(self, first: int) -> Iterate:
+        """The same iterations from ``first`` on (asking again for the ones still open)."""
+        its = range(first, self.last + 1)
+        return Iterate.plan(self.step, first, [self.expect(k) for k in its])
 
 
 class Stop(MessageBase):

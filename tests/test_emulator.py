@@ -85,6 +85,7 @@ def test_emulator_equals_in_process(tmp_path, case):
     for a, b in zip(ref.estimates, res.estimates, strict=True):
         np.testing.assert_array_equal(a, b)  # the result's estimates are the file's
     assert res.extra["left"] == []
+    assert res.extra["iterates"] == steps  # one control per step: the agents go on alone
     assert res.config["sensor"] == sensor
     if comm_range is not None:
         # the range really cuts links: fewer pairs than all

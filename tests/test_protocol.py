@@ -460,6 +460,29 @@ def test_iterate_lists_round_trip() -> None:
     assert msg.includes(0) and msg.includes(7) and not msg.includes(3)
 
 
+def test_an_iterate_plan_names_each_iterations_senders() -> None:
+    """Several iterations in one message: per iteration and robot its own senders; a slice
+    from a later iteration keeps those that follow; iterations outside it are refused."""
+    plan = [{4: [0, 9], 0: [], 7: [4]}, {4: [9], 0: [4, 7], 7: []}, {4: [], 0: [7], 7: [0]}]
+    msg = decode(encode(Iterate.plan(5, 2, plan)))
+    assert (msg.iteration, msg.through, msg.last, msg.iterations) == (2, 4, 4, 3)
+    assert [msg.expect(k) for k in (2, 3, 4)] == plan
+    assert msg.expect() == plan[0] and msg.expected(0, 3) == [4, 7] and msg.expected(3, 4) == []
+    later = msg.sliced(4)
+    assert (later.iteration, later.last) == (4, 4) and later.expect() == plan[2]
+    assert later.through is None  # one iteration: as Iterate.of writes it
+    with pytest.raises(ValueError, match="asks for 2 to 4"):
+        msg.expected(4, 5)
+    with pytest.raises(ValueError, match=r"expects\[1\] names robots \[4, 0\]"):
+        Iterate.plan(5, 2, [{4: [], 0: [], 7: []}, {4: [], 0: []}])
+    with pytest.raises(ValidationError, match="through is 1, before iteration 2"):
+        Iterate(step=5, iteration=2, through=1)
+    with pytest.raises(ValidationError, match=r"duplicate id 9 \(iteration 3\)"):
+        Iterate.plan(5, 2, [{4: [9]}, {4: [9, 9]}])
+    with pytest.raises(ValidationError, match=r"sender_start has shape \(2,\), expected \(3,\)"):
+        Iterate(step=5, iteration=2, through=3, robots=[4], sender_start=[0, 0], senders=[])
+
+
 def test_wrong_version_names_v() -> None:
     with pytest.raises(ValidationError) as info:
         Step(step=1, v=PROTOCOL_VERSION + 1)

@@ -162,9 +162,9 @@ def test_the_coordinators_queue_is_bounded_and_counts_what_it_drops(tmp_path: Pa
 
 
 def test_an_agent_asked_again_sends_again_and_never_iterates_twice() -> None:
-    """An Iterate this robot has run: the batches of the iteration before and of that one,
-    and its report, go out again (the very bytes); one it is running: the batches of the
-    one before; an older one: nothing."""
+    """An Iterate this robot has run or is running: its batches from the iteration before
+    that one on, and its reports from that one on, go out again (the very bytes); one older
+    than what it keeps: nothing; a later one: run."""
     agent = Agent(AgentConfig(run="x"), session=None)  # type: ignore[arg-type]
     agent.id, agent.iters_per_step = 0, 3
     put: list = []
@@ -177,20 +177,35 @@ def test_an_agent_asked_again_sends_again_and_never_iterates_twice() -> None:
     agent.pub_state = Pub()
     assert not agent._repeated(1, 0)  # nothing done yet: a new iteration
     agent._sent = {(1, 0): [("gbp/1", b"a")], (1, 1): [("gbp/1", b"b")]}
-    agent._done, agent._last_report = (1, 1), b"report-1-1"
+    agent._reports = {(1, 0): b"report-1-0", (1, 1): b"report-1-1"}
+    agent._done = (1, 1)
     assert agent._repeated(1, 1)
     assert put == [("gbp/1", b"a"), ("gbp/1", b"b"), ("state", b"report-1-1")]
     put.clear()
-    assert agent._repeated(1, 0) and put == []  # older: ignored
+    assert agent._repeated(1, 0)  # its report lost too: everything since
+    assert put == [("gbp/1", b"a"), ("gbp/1", b"b"), ("state", b"report-1-0"),
+                   ("state", b"report-1-1")]  # fmt: skip
+    put.clear()
     assert not agent._repeated(1, 2)  # the next one: run it
     agent._doing = (1, 2)
     assert agent._repeated(1, 2) and put == [("gbp/1", b"b")]  # under way: batches only
     agent._sent = {(1, 2): [("gbp/1", b"c")], (2, 0): [("gbp/1", b"d")]}
-    agent._doing, agent._done, agent._last_report = None, (2, 0), b"report-2-0"
+    agent._reports = {(1, 2): b"report-1-2", (2, 0): b"report-2-0"}
+    agent._doing, agent._done = None, (2, 0)
     put.clear()
     assert agent._repeated(2, 0)  # a step's first: the batches of the last step's last
     assert put == [("gbp/1", b"c"), ("gbp/1", b"d"), ("state", b"report-2-0")]
-    assert agent.resent == 3
+    put.clear()
+    assert agent._repeated(1, 1) and put == []  # older than what it keeps: ignored
+    assert agent.resent == 4
+
+
+def test_an_agent_keeps_one_step_and_one_iteration_of_what_it_sent() -> None:
+    agent = Agent(AgentConfig(run="x"), session=None)  # type: ignore[arg-type]
+    agent.iters_per_step = 3
+    store = {(t, k): b"" for t in (1, 2, 3) for k in range(3)}
+    agent._keep(store)
+    assert sorted(store) == [(2, 2), (3, 0), (3, 1), (3, 2)]
 
 
 def test_the_journal_reads_back_what_it_wrote(tmp_path: Path) -> None:

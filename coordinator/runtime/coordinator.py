@@ -3,8 +3,10 @@
 It answers join queries (assigning ids; a restarted robot may ask for its old one),
 watches every robot's liveliness token, and drives the run in lockstep: for each step it
 moves the world, publishes the link state and each robot's own sensing, then for each
-iteration publishes ``iterate`` naming, per robot, the senders whose batches of the
-previous iteration the channel delivered, and waits until every live robot has reported.
+step's iterations publishes one ``iterate`` naming, per iteration and robot, the senders
+whose batches of the iteration before the channel delivers, and collects every live
+robot's report of each iteration in turn while the robots go on (an agent that holds the
+batches it expects goes to the next iteration at once).
 A robot whose token disappears is dropped from the run at once; the run goes on and the
 results say who left and when.
 
@@ -16,13 +18,14 @@ a schedule or by hand (a query on ``ctl/fault``, see ``swarm fault``). A robot t
 paused or killed is left out of the lockstep at once; a robot that comes back (a restart:
 it rejoins under its old id; or a thawed or reconnected one) is sent the sensing of every
 step it missed (the coordinator keeps the world's sensing history) and takes part again
-from the next iteration, expecting no batches of the iteration it missed.
+from the next step, expecting no batches of the iteration it missed.
 
 Surviving the router and the coordinator (``docs/design/security.md``). The lockstep
 tolerates lost controls and reports: when reports are missing for a while (:data:`RETRY_S`,
 longer if iterations take longer) the coordinator publishes the step's sensing of the robots
-it waits for, the link state and the iteration again; an agent that has already run that
-iteration sends its report and its batches again instead of iterating twice. A robot
+it waits for, the link state and the step's iterations from the one it waits for; an agent
+that has already run that iteration sends its reports and its batches from there again
+instead of iterating twice. A robot
 whose token vanishes while this session is cut off from its router
 (:class:`agent.linkwatch.RouterWatch`) is not dropped: it is waited for until it reconnects
 (or :data:`RECONNECT_GRACE_S` after the router is back). The results are written after every
@@ -184,12 +187,14 @@ class Coordinator:
         self._unreachable: set[int] = set()  # of those, the ones that went with the router
         self._expected: set[int] = set()  # resuming: robots alive in the journal, not seen yet
         self.retries = 0  # iterations published again
+        self.iterates = 0  # Iterates published, not counting those published again
         self.oversize = 0  # state samples refused unread for their size
         self._dropped_logged = 0
         self._iter_s = 0.0  # how long an iteration's reports take (moving average)
         self._last_links: P.LinkState | None = None
         self._bursts: list[P.Burst] = []  # this step's bursty losses (faults)
-        self._last_iterate: P.Iterate | None = None
+        self._last_iterate: P.Iterate | None = None  # the step's plan of iterations
+        self._early: dict[tuple[int, int], list[P.StateReport]] = {}  # reports ahead of it
         self._stopping = False
         self._byes: set[int] = set()
         self._digests: list[str] = []  # each step's sensing digest (the journal's check)
@@ -531,6 +536,9 @@ class Coordinator:
         waiting = set(self.live()) if participants is None else set(participants) & set(self.live())
         reported: set[int] = set()
         energy, max_lambda = 0.0, 0.0
+        early = self._early.pop((t, k), [])
+        for old in [at for at in self._early if at < (t, k)]:
+            del self._early[old]
         t0 = time.monotonic()
         retry_at = t0 + self._retry_interval()
         retried = False
@@ -547,7 +555,11 @@ class Coordinator:
                 retried = True
                 retry_at = now + self._retry_interval()
             try:
-                rep = self._next(max(1e-3, min(0.5, deadline - now, retry_at - now)))
+                rep = (
+                    early.pop(0)
+                    if early
+                    else self._next(max(1e-3, min(0.5, deadline - now, retry_at - now)))
+                )
             except queue.Empty:
                 if time.monotonic() > deadline:
                     self.log.event("report_timeout", step=t, iteration=k, missing=sorted(waiting))
@@ -556,6 +568,9 @@ class Coordinator:
                     ) from None
                 continue
             waiting &= set(self.live())
+            if rep is not None and (rep.step, rep.iteration) > (t, k):
+                self._early.setdefault((rep.step, rep.iteration), []).append(rep)
+                continue  # a robot gone on ahead: its report is collected in its turn
             if rep is None or (rep.step, rep.iteration) != (t, k) or rep.robot not in waiting:
                 continue
             self._record(rep)
@@ -592,8 +607,9 @@ class Coordinator:
                 self._put(P.sense_key(self.run, r), self.sensing_log[s - 1][r])
         if self._last_links is not None:
             self._put(P.ctl_key(self.run, "links"), self._last_links)
-        if self._last_iterate is not None:
-            self._put(P.ctl_key(self.run, "iterate"), self._last_iterate)
+        it = self._last_iterate
+        if it is not None and it.step == t and it.iteration <= k <= it.last:
+            self._put(P.ctl_key(self.run, "iterate"), it.sliced(k))
 
     def _open(self) -> None:
         run = self.run
@@ -947,11 +963,13 @@ class Coordinator:
         return None if any(x is None for x in info) else np.stack(info)
 
     def run_lockstep(self, start: int = 0) -> list[dict[str, Any]]:
-        """The schedule's events over Zenoh: ``Iterate`` names, per robot, the senders whose
-        batches of the previous ``Deliver`` the channel passed; the reports of every live
-        robot close an iteration. ``start``: the events already over (a resumed run: they
-        are replayed without publishing, :meth:`_replay`). Returns the history; the journal
-        is written after each step's sensing, each iteration and each step's end."""
+        """The schedule's events over Zenoh: a step's first ``Iterate`` publishes the plan of
+        its iterations (:meth:`_plan`: per iteration and robot, the senders whose batches of
+        the ``Deliver`` before it the channel passes); the reports of every robot taking
+        part, collected in turn, close each iteration. ``start``: the events already over
+        (a resumed run: they are replayed without publishing, :meth:`_replay`). Returns the
+        history; the journal is written after each step's sensing, each iteration and each
+        step's end."""
         iters = self.cfg.gbp.iters_per_step
         sched = S.Schedule(self.steps, iters, window=self.world.window)
         history = self.history
@@ -966,8 +984,9 @@ class Coordinator:
                 self._checkpoint(i + 1)
             elif isinstance(ev, S.Links):
                 self._links(ev.step)
-            elif isinstance(ev, S.Deliver):
+            elif isinstance(ev, S.Deliver) and not self._planned(ev.step, ev.iteration + 1):
                 # the agents take these batches in themselves; the next Iterate names them
+                # (within a step's plan, the plan has named them)
                 expect = self._expect(
                     set(self.live()),
                     self._reported,
@@ -979,12 +998,15 @@ class Coordinator:
                 )
             elif isinstance(ev, S.Iterate):
                 t, k = ev.step, ev.iteration
-                if expect is None:
-                    expect = {r: [] for r in self.live()}
-                self._last_iterate = P.Iterate.of(t, k, expect)
-                self._put(P.ctl_key(self.run, "iterate"), self._last_iterate)
-                self._reported = self._collect(t, k, set(expect))
-                expect = None
+                if not self._planned(t, k):
+                    if expect is None:
+                        expect = {r: [] for r in self.live()}
+                    self._last_iterate = self._plan(t, k, iters, expect)
+                    self._put(P.ctl_key(self.run, "iterate"), self._last_iterate)
+                    self.iterates += 1
+                    expect = None
+                assert self._last_iterate is not None
+                self._reported = self._collect(t, k, set(self._last_iterate.robots.tolist()))
                 self._checkpoint(i + 1)
                 if self.progress:
                     self.progress("iterations", (t - 1) * iters + k + 1, self.steps * iters)
@@ -993,6 +1015,25 @@ class Coordinator:
                 self._checkpoint(i + 1)
             self._events_done = i + 1
         return history
+
+    def _planned(self, t: int, k: int) -> bool:
+        """Whether the published plan covers iteration (t, k)."""
+        it = self._last_iterate
+        return it is not None and it.step == t and it.iteration <= k <= it.last
+
+    def _plan(self, t: int, k: int, iters: int, expect: dict[int, list[int]]) -> P.Iterate:
+        """Iterations k to the step's last: the first waits for ``expect`` (the senders of
+        the iteration before that the channel delivered); each later one for the senders
+        among the taking part whose batches the channel delivers, as the Deliver events in
+        between would find them when every robot taking part reports (:meth:`_expect`)."""
+        robots = set(expect)
+        plan = [expect]
+        for j in range(k, iters - 1):
+            plan.append(
+                self._expect(robots, robots, self._nbrs[t], self.channel.up,
+                             self.channel.robot_loss, t, j)
+            )  # fmt: skip
+        return P.Iterate.plan(t, k, plan)
 
     def _replay(self, ev: S.Event) -> None:
         """An event a resumed run had already done: the world and the channel are brought
@@ -1056,6 +1097,7 @@ class Coordinator:
                 "per_robot_final": self._per_robot(t),
                 "steps_done": t,
                 "retries": self.retries,
+                "iterates": self.iterates,
                 "dropped_reports": self.q.dropped,
                 "resumed_at": None if self.resumed is None else self.resumed.state["step"],
             },

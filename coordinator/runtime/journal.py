@@ -24,9 +24,10 @@ publishing anything (the world advances, the channel takes each step's links, th
 neighbours are recounted), checking each step's sensing against the digest. It then opens
 its session, sees the agents' liveliness tokens (history), waits for the robots that were
 alive (they keep their graphs: no join, no catch-up) and goes on with the next event. The
-agents are at most one iteration ahead of the journal: an ``Iterate`` they have already run
-makes them send its report and their batches again (:meth:`agent.node.Agent._repeated`),
-so the final estimates are those of an uninterrupted run.
+agents may be iterations of the step ahead of the journal (not a step): the step's
+``Iterate`` from the journal's next iteration on makes them send the reports and batches
+they put since again (:meth:`agent.node.Agent._repeated`), so the final estimates are those
+of an uninterrupted run.
 """
 
 from __future__ import annotations
