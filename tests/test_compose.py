@@ -381,13 +381,81 @@ def test_several_robots_per_container(tmp_path: Path) -> None:
     assert leftovers(res["compose"]["project"]) == []
 
 
-def backbone_rx(container, network: str) -> int:
-    """The bytes ``container`` received on its interface of ``network``, by its kernel."""
-    container.reload()
-    ip = container.attrs["NetworkSettings"]["Networks"][network]["IPAddress"]
-    out = container.exec_run(["ip", "-o", "-4", "addr"]).output.decode()
-    (dev,) = [x.split()[1] for x in out.splitlines() if f" {ip}/" in x]
-    return int(container.exec_run(["cat", f"/sys/class/net/{dev}/statistics/rx_bytes"]).output)
+class ReceivedIPv4:
+    """The IPv4 frames a container receives on its interface of a network, each with its
+    time and size: a packet socket on the host's end of the container's veth (what that
+    end sends, the container receives), IPv4 only: the bridge's own frames (ARP, the host
+    bridge's IPv6 router solicitations of 70 bytes) are not counted. Needs
+    root on the host, as the Docker Engine does."""
+
+    def __init__(self, client, project: str, service: str, network: str) -> None:  # noqa: ANN001
+        import threading
+
+        self.client, self.network = client, network
+        self.labels = [f"com.docker.compose.project={project}",
+                       f"com.docker.compose.service={service}"]  # fmt: skip
+        self.frames: list[tuple[float, int]] = []
+        self.errors: list[str] = []
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> ReceivedIPv4:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join(10)
+
+    def _host_end(self) -> str | None:
+        """The host's name of the container's veth on the network (None: not up yet)."""
+        import socket
+
+        found = self.client.containers.list(filters={"label": self.labels})
+        if not found:
+            return None
+        (c,) = found
+        nets = c.attrs["NetworkSettings"]["Networks"]
+        if self.network not in nets or not nets[self.network]["IPAddress"]:
+            return None
+        ip = nets[self.network]["IPAddress"]
+        out = c.exec_run(["ip", "-o", "-4", "addr"]).output.decode()
+        (dev,) = [x.split()[1] for x in out.splitlines() if f" {ip}/" in x]
+        peer = int(c.exec_run(["cat", f"/sys/class/net/{dev}/iflink"]).output)
+        return socket.if_indextoname(peer)
+
+    def _run(self) -> None:
+        import errno
+        import socket
+        import time
+
+        ETH_P_ALL, ETH_P_IP = 0x0003, b"\x08\x00"  # (frames sent are seen with ALL only)
+        host_end = None
+        while host_end is None and not self.stop.is_set():
+            try:
+                host_end = self._host_end()
+            except Exception as e:  # noqa: BLE001 - the container is still starting
+                self.errors.append(repr(e))
+            if host_end is None:
+                time.sleep(0.2)
+        if host_end is None:
+            return
+        with socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(ETH_P_ALL)) as sk:
+            sk.bind((host_end, ETH_P_ALL))
+            sk.settimeout(0.2)
+            while not self.stop.is_set():
+                try:
+                    data, addr = sk.recvfrom(65536)
+                except TimeoutError:
+                    continue
+                except OSError as e:
+                    self.errors.append(repr(e))
+                    if e.errno == errno.ENETDOWN:  # it went down (and up) as it started
+                        continue
+                    return  # the veth went away with the container
+                # the host's end sends it: the container receives it
+                if addr[2] == socket.PACKET_OUTGOING and data[12:14] == ETH_P_IP:
+                    self.frames.append((time.time(), len(data)))
 
 
 @requires_docker
@@ -397,46 +465,21 @@ def test_a_cut_between_two_sites_stops_their_routers_traffic_until_it_heals(
     """`cut: [2, 3]` on an authenticated two-site run (robots 0, 1 at site a with the
     coordinator, 2, 3 at site b): site b's router is taken off the backbone for real. From
     the cut to the heal (the run holds some 10 s for the routers' lease in between), site
-    a's router receives no byte on the backbone (its kernel's counter), site b's robots do
-    not iterate while site a's do, and after the heal the link carries traffic again, site
-    b's robots are back and the run completes."""
-    import threading
-    import time
-
+    a's router receives no IPv4 frame on the backbone (a packet socket on its veth), site
+    b's robots do not iterate while site a's do, and after the heal the link carries
+    traffic again, site b's robots are back and the run completes."""
     import docker
 
     client = docker.from_env()
     out, project = tmp_path / "cut", "gbp-cut"
     schedule = tmp_path / "cut.yaml"
     schedule.write_text("faults:\n  - {at: 3, for: 4, cut: [2, 3]}\n")
-    samples: list[tuple[float, int, float]] = []  # (time before, rx bytes, time after)
-    stop = threading.Event()
-
-    def sample() -> None:
-        while not stop.is_set():
-            try:
-                flt = {"label": [f"com.docker.compose.project={project}",
-                                 "com.docker.compose.service=router_a"]}  # fmt: skip
-                (ra,) = client.containers.list(filters=flt)
-                while not stop.is_set():
-                    t0 = time.time()
-                    n = backbone_rx(ra, f"{project}_backbone")
-                    samples.append((t0, n, time.time()))
-                    time.sleep(0.05)
-            except Exception:  # noqa: BLE001 - not up yet
-                time.sleep(0.2)
-
-    t = threading.Thread(target=sample, daemon=True)
-    t.start()
-    try:
+    with ReceivedIPv4(client, project, "router_a", f"{project}_backbone") as seen:
         res = compose_run(
             out,
             "--robots 4 --steps 9 --iters 10 --seed 3 --sites 2",
             "--project", project, "--faults", str(schedule),
         )  # fmt: skip
-    finally:
-        stop.set()
-        t.join(10)
     (cut,) = res["faults"]
     router_b = cut["how"]["cut"].rsplit(" ", 1)[1]  # compose's name
     assert "router_b" in router_b, cut["how"]
@@ -450,14 +493,16 @@ def test_a_cut_between_two_sites_stops_their_routers_traffic_until_it_heals(
     (lifted,) = [e for e in coord if e["event"] == "fault_lifted"]
     assert applied["fields"]["gone"] == {"2": True, "3": True}
     assert lifted["fields"]["rejoined"] == {"2": True, "3": True}
-    # a reading is of the cut if it began after the cut was made and ended before the
-    # heal began (the link carries bytes while `docker network connect` is still running)
+    # the cut is made when `docker network disconnect` has returned; the link may carry
+    # bytes again once `docker network connect` has begun
     heal_began = healed["fields"]["began"]
     assert made["time"] < heal_began < healed["time"], (made, healed)
-    during = [n for t0, n, t1 in samples if made["time"] < t0 and t1 < heal_began]
-    after = [n for t0, n, _ in samples if t0 > lifted["time"]]
-    assert len(during) >= 3 and during[-1] == during[0], during  # not a byte received
-    assert after and after[-1] > during[-1]  # the link is back
+    assert seen.frames, seen.errors
+    before = [n for at, n in seen.frames if at < made["time"]]
+    during = [(at, n) for at, n in seen.frames if made["time"] < at < heal_began]
+    after = [n for at, n in seen.frames if at > lifted["time"]]
+    assert heal_began - made["time"] > 5.0  # the routers' lease in between
+    assert len(before) > 10 and during == [] and len(after) > 10, (len(before), during)
     # site b's robots sat the cut out; site a's went on
     iters = {
         recs[-1]["fields"]["robot"]: {
