@@ -64,6 +64,28 @@ def burst_bad(seed: int, snd, rcv, step: int, iters: int, burst: P.Burst) -> np.
     return bad
 
 
+#: Burst chains computed so far, by (burst, seed, step, links): the burst itself (held so
+#: that its id stays its own) and the chain's states over the iterations it covers.
+_CHAINS: dict[tuple, tuple[P.Burst, np.ndarray]] = {}
+_CHAINS_MAX = 4096
+
+
+def burst_bad_at(seed: int, snd, rcv, step: int, it: int, burst: P.Burst) -> np.ndarray:
+    """:func:`burst_bad`'s state at iteration ``it`` alone (shape S), from a chain kept
+    for the step and grown by doubling, so that asking for a step's iterations in turn
+    costs O(K) draws instead of O(K^2). The chain's first i states do not depend on how
+    long it is, so the answer is :func:`burst_bad`'s, bit for bit."""
+    snd, rcv = np.asarray(snd, dtype=np.int64), np.asarray(rcv, dtype=np.int64)
+    key = (id(burst), seed, step, snd.shape, snd.tobytes(), rcv.shape, rcv.tobytes())
+    got = _CHAINS.get(key)
+    if got is None or got[1].shape[-1] <= it:
+        n = max(it + 1, 2 * (got[1].shape[-1] if got is not None else 0), 32)
+        if len(_CHAINS) >= _CHAINS_MAX:
+            _CHAINS.clear()
+        got = _CHAINS[key] = (burst, burst_bad(seed, snd, rcv, step, n, burst))
+    return got[1][..., it]
+
+
 def burst_loss(p, bad: np.ndarray, burst: P.Burst):
     """``p`` with a burst's loss on top: ``1 - (1 - p)(1 - h)``, h its state's loss."""
     h = np.where(bad, burst.loss_bad, burst.loss_good)
@@ -140,7 +162,7 @@ class LinkView:
             p = 1.0 - (1.0 - p) * (1.0 - self.own.get(peer, 0.0))
         for b in self.bursts:
             if peer in b.receivers and peer != me:
-                bad = burst_bad(self.seed, me, peer, step, it + 1, b)[-1]
+                bad = burst_bad_at(self.seed, me, peer, step, it, b)
                 p = float(burst_loss(p, bad, b))
         return p <= 0.0 or _uniform(self.seed, LOSS_TAG, me, peer, step, it) >= p
 

@@ -639,6 +639,27 @@ def test_bursts_have_the_share_length_and_loss_they_are_given() -> None:
     assert f.describe()["mean_loss"] == pytest.approx(0.22)
 
 
+def test_a_bursts_chain_is_drawn_once_per_step_and_link(monkeypatch) -> None:
+    """Asking for a step's iterations in turn (as the coordinator's plan and the senders
+    do) gives :func:`burst_bad`'s state at each, bit for bit, for one link and for many,
+    while drawing the chain a few times (doubling) instead of once per iteration."""
+    import agent.transport as T
+
+    (f,) = parse_schedule([{"at": 1, "burst": 3, "bad_share": 0.3, "loss_bad": 0.9}], 2, 4)
+    (b,) = FaultInjector([f], 2).channel(1).bursts
+    calls = []
+    real = T.burst_bad
+    monkeypatch.setattr(T, "burst_bad", lambda *a: calls.append(a[4]) or real(*a))
+    K, snd = 200, np.array([0, 2, 5])
+    for it in range(K):
+        assert T.burst_bad_at(7, 0, 1, 4, it, b) == real(7, 0, 1, 4, it + 1, b)[-1]
+        np.testing.assert_array_equal(
+            T.burst_bad_at(7, snd, 1, 4, it, b), real(7, snd, 1, 4, it + 1, b)[..., -1]
+        )
+    assert calls == [32, 32, 64, 64, 128, 128, 256, 256]  # one link, then three
+    assert T.burst_bad_at(7, 0, 1, 5, 3, b) == real(7, 0, 1, 5, 4, b)[-1]  # another step
+
+
 @pytest.mark.parametrize(
     "entry, match",
     [

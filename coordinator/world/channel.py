@@ -29,7 +29,7 @@ import numpy as np
 from scipy.special import ndtr
 
 from agent.gbp.keys import uniform
-from agent.transport import LOSS_TAG, burst_bad, burst_loss, link_loss
+from agent.transport import LOSS_TAG, burst_bad_at, burst_loss, link_loss
 
 
 @dataclass(frozen=True)
@@ -213,7 +213,7 @@ def with_bursts(loss, bursts: list, seed: int, snd: np.ndarray, rcv: int, step: 
         on = np.isin(snd, b.senders) & (snd != rcv)
         if on.any():
             loss = np.array(np.broadcast_to(loss, snd.shape), dtype=np.float64)
-            bad = burst_bad(seed, snd[on], rcv, step, it + 1, b)[..., -1]
+            bad = burst_bad_at(seed, snd[on], rcv, step, it, b)
             loss[on] = burst_loss(loss[on], bad, b)
     return loss
 
