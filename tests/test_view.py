@@ -244,3 +244,40 @@ def test_an_agent_without_rerun_logs_why_and_runs_on(monkeypatch):
         log.events[0][0] == "view_unavailable" and "gbp-swarm[view]" in log.events[0][1]["reason"]
     )
     assert type(open_view(None, 3, 30, log)) is View and len(log.events) == 1
+
+
+def test_the_links_delivered_share_counts_the_steps_bursts(tmp_path) -> None:
+    """A burst on robot 0's batches to robot 1 and 2 (all lost in the bad state, half the
+    time bad): the share of the step's batches the view gives each pair is the one the
+    senders' own transports deliver (:class:`agent.transport.LinkView`, the agents' side of
+    the same decision), and a pair outside the burst stays at 1."""
+    import protocol as P
+    from agent.transport import LinkView
+    from coordinator.outputs.rerun import RerunObserver, RerunTarget
+    from coordinator.runs.observe import StepView
+    from coordinator.world.scenario import Estimates
+
+    n, iters, seed, step = 3, 40, 5, 2
+    burst = P.Burst(senders=[0], receivers=[1, 2], to_bad=0.25, to_good=0.25, bad_share=0.5)
+    obs = RerunObserver(RerunTarget(save=tmp_path / "x.rrd"))
+    obs.iters, obs.seed = iters, seed
+    obs.truth_T = {r: np.eye(4) for r in range(n)}
+    up = np.ones((n, n), dtype=bool)
+    e = Estimates(np.zeros((n, 1, 4, 4)), np.zeros((n, 4, 4)), np.zeros((n, 3)))
+    view = StepView(step=step, robots=list(range(n)), estimates=e, truth=e, sensing=[],
+                    up=up, metrics={}, loss=0.0, bursts=[burst])  # fmt: skip
+    pairs, states, shares = obs.link_states(view)
+    got = dict(zip(pairs, zip(states, shares, strict=True), strict=True))
+    state = P.LinkState(step=step, loss=0.0, seed=seed, bursts=[burst])
+    links = {s: LinkView.from_msg(state, s) for s in range(n)}
+
+    def sent(s: int, r: int) -> float:
+        return np.mean([links[s].delivered(s, r, step, k) for k in range(iters)])
+
+    for i, j in [(0, 1), (0, 2)]:
+        want = 0.5 * (sent(i, j) + sent(j, i))
+        assert got[(i, j)] == ("lossy", pytest.approx(want, abs=1e-12)), (i, j, want)
+        assert 0.55 < want < 0.95  # the robot 0 -> j half of the batches lost about half
+    assert got[(1, 2)] == ("delivered", 1.0)
+    view.bursts = []
+    assert all(s == ("delivered", 1.0) for s in zip(*obs.link_states(view)[1:], strict=True))

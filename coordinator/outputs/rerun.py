@@ -31,7 +31,7 @@ import numpy as np
 from agent import view as V
 from coordinator.runs.metrics import pose_rmse
 from coordinator.runs.observe import IterationView, Observer, StepView
-from coordinator.world.channel import delivered
+from coordinator.world.channel import delivered, with_bursts
 from coordinator.world.scenario import Estimates
 
 DEFAULT_PORT = 9876
@@ -283,7 +283,8 @@ class RerunObserver(Observer):
 
     def link_states(self, view: StepView) -> tuple[list[tuple[int, int]], list[str], list[float]]:
         """Every pair of robots with known positions (i < j), its state at this step and the
-        share of the step's batches (both ways, every iteration) the channel delivered."""
+        share of the step's batches (both ways, every iteration) the channel delivered, the
+        step's bursts included."""
         up = np.asarray(view.up, dtype=bool)
         n = up.shape[0]
         loss = self.comm_loss if view.loss is None else view.loss
@@ -294,8 +295,16 @@ class RerunObserver(Observer):
         if len(known) > 1:
             S, R = np.broadcast_arrays(snd, rcv)
             lo = loss if np.ndim(loss) == 0 else np.asarray(loss)[S, R]
+            senders = np.array(known, dtype=np.int64)
             for k in range(self.iters):
-                ok += delivered(up, lo, self.seed, S, R, view.step, k)
+                lo_k = lo
+                if view.bursts:  # each receiver's column, as the coordinator's _expect does
+                    lo_k = np.array(np.broadcast_to(lo, S.shape), dtype=np.float64)
+                    for c, r in enumerate(known):
+                        lo_k[:, c] = with_bursts(
+                            lo_k[:, c], view.bursts, self.seed, senders, r, view.step, k
+                        )
+                ok += delivered(up, lo_k, self.seed, S, R, view.step, k)
             ok /= self.iters
         for a, i in enumerate(known):
             for b in range(a + 1, len(known)):

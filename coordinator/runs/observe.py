@@ -28,7 +28,8 @@ class StepView:
     results schema's ``M``. ``info`` (where known) the information matrix of each robot's
     current pose in its tangent space, (len(robots), d, d). ``loss`` (where known) the
     channel's drop probability of the step's batches, faults included: one for every link,
-    or (N, N) per link (None: the config's ``comm_loss``).
+    or (N, N) per link (None: the config's ``comm_loss``); ``bursts`` the step's bursty
+    losses on top (``protocol.Burst``, the link state's).
     """
 
     step: int
@@ -40,6 +41,7 @@ class StepView:
     metrics: dict[str, Any]
     info: np.ndarray | None = None
     loss: float | np.ndarray | None = None
+    bursts: list[P.Burst] = field(default_factory=list)
 
 
 @dataclass

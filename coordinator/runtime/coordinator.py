@@ -952,6 +952,7 @@ class Coordinator:
                     metrics=history[-1]["metrics"],
                     loss=self.channel.loss_of(*np.ogrid[: self.n, : self.n]),
                     info=self._pose_info(robots),
+                    bursts=list(self._bursts),
                 )
             )
         if t < self.steps:
