@@ -116,8 +116,19 @@ def store_views(es: EdgeStore) -> dict[str, np.ndarray]:
     return v
 
 
+_U5: dict[tuple[int, int, int, int], np.ndarray] = {}
+
+
 def _u5(seed: int, direction: int, step: int, it: int) -> np.ndarray:
-    return np.array([seed, 0, direction, step, it], np.int64).view(np.uint64)
+    """The dropout key of an iteration (read only by the kernels): made once for every
+    block and space of the iteration."""
+    key = (seed, direction, step, it)
+    u = _U5.get(key)
+    if u is None:
+        if len(_U5) >= 64:
+            _U5.clear()
+        u = _U5[key] = np.array([seed, 0, direction, step, it], np.int64).view(np.uint64)
+    return u
 
 
 def _parallel(n: int) -> bool:
@@ -160,12 +171,14 @@ def factor_phase(graph: FactorGraph, blk: FactorBlock, step: int, it: int, st: I
     args[32:35] = pre
     kernel = KP.factor_phase_parallel if _parallel(t.n) else KP.factor_phase
     _singular(kernel(*args))
-    idx = np.flatnonzero(blk.active[: t.n])
-    if len(idx) == 0:
+    act = blk.active[: t.n]
+    n_act = int(np.count_nonzero(act))
+    if n_act == 0:
         return
-    st.n_active += len(idx)
-    st.energy += float(t["E"][idx].sum())
-    st.max_lambda = max(st.max_lambda, float(t["lam"][idx].max()))
+    st.n_active += n_act
+    # the active factors' rows in order, as np.flatnonzero would index them
+    st.energy += float(t["E"][act].sum())
+    st.max_lambda = max(st.max_lambda, float(t["lam"][act].max()))
 
 
 def _factor_args(blk: FactorBlock, lay: Layout, views: list[dict], s) -> list:  # noqa: ANN001
