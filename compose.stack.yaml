@@ -94,6 +94,7 @@ services:
       <<: *swarm-env
       SWARM_JOURNAL_DIR: /journal
       SWARM_HEALTH_FILE: /tmp/swarm-agent.health
+      SWARM_PROCESSES:          # robots per task (compose-run --agents-per-container)
     cap_add: [NET_ADMIN]        # honoured by stack deploy from Docker 20.10 on
     networks: [swarm]
     volumes:

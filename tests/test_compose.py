@@ -353,6 +353,39 @@ def test_a_stack_on_a_swarm_runs_and_leaves_the_swarm_as_found(tmp_path: Path) -
 
 
 @requires_docker
+def test_a_stack_with_several_robots_per_task(tmp_path: Path) -> None:
+    """`--engine swarm --agents-per-container 2`: 4 authenticated robots in 2 tasks of the
+    stack (replicas from the file compose-run writes), each robot its own process forked in
+    its task's container, kernel-layer loss on the whole second task for two steps: the
+    estimates are `swarm sim`'s exactly, each task holds 2 robots by the placement, and the
+    Engine is left as it was found."""
+    before = swarm_state()
+    opts = "--robots 4 --steps 4 --iters 5 --seed 4"
+    out, stack = tmp_path / "stk2", "gbp-stk2"
+    schedule = tmp_path / "loss.yaml"
+    schedule.write_text("faults:\n  - {at: 2, for: 2, loss: 0.2, robots: [2, 3], layer: kernel}\n")
+    res = compose_run(
+        out, opts, "--engine", "swarm", "--project", stack, "--agents-per-container", "2",
+        "--faults", str(schedule),
+    )  # fmt: skip
+    assert (out / "compose.stack.tasks.yaml").read_text().rstrip().endswith("replicas: 2")
+    mem = res["compose"]["memory"]
+    assert mem["by_service"]["agent"]["containers"] == 2 and mem["robots_per_container"] == 2
+    placement = res["compose"]["security"]["placement"]
+    held = {c: sorted(int(r) for r in placement if placement[r] == c) for c in placement.values()}
+    assert sorted(held.values()) == [[0, 1], [2, 3]]
+    assert all(c.startswith(f"{stack}_agent.") for c in held)
+    (loss,) = res["faults"]
+    assert loss["how"]["kernel"] == "iptables" and not loss.get("errors"), loss
+    logs = agent_logs(out)
+    assert len(logs) == 4 and all(recs[-1]["event"] == "bye" for recs in logs)
+    pid = {recs[-1]["fields"]["robot"]: recs[-1]["pid"] for recs in logs}
+    assert all(len({pid[r] for r in robots}) == 2 for robots in held.values())  # 2 processes
+    assert_as_in_process(res, opts, tmp_path / "sim")
+    assert swarm_state() == before
+
+
+@requires_docker
 def test_several_robots_per_container(tmp_path: Path) -> None:
     """`--agents-per-container 4`: 8 authenticated robots in 2 agent containers, each robot
     its own process forked in its container from one warmed parent; kernel-layer loss on the

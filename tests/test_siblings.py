@@ -162,7 +162,11 @@ def test_one_command_runs_four_authenticated_robots_as_swarm_sim_does(tmp_path: 
             "{at: 2, rate: 1mbit, robots: [0, 1, 2, 3]}",
             r"faults\[0\]\.layer: 'kernel' with --agents-per-container 4 and --insecure",
         ),
-        ("--robots 4 --agents-per-container 2 --engine swarm", None, r"--engine swarm is not"),
+        (
+            "--robots 5 --agents-per-container 2 --engine swarm",
+            None,
+            r"--agents-per-container: 2 does not divide the robots of each site \[5\]",
+        ),
         ("--robots 4 --agents-per-container 0", None, r"--agents-per-container: invalid value 0"),
     ],
 )

@@ -250,11 +250,6 @@ def check_per_container(a: argparse.Namespace, schedule: list) -> None:
         raise options.ConfigError(f"--agents-per-container: invalid value {k!r} (>= 1)")
     if k == 1:
         return
-    if a.engine == "swarm":
-        raise options.ConfigError(
-            f"--agents-per-container: {k} with --engine swarm is not built (a stack's "
-            "replicas are its robots)"
-        )
     shares = site_shares(a.robots, a.sites)
     if any(n % k for n in shares):
         raise options.ConfigError(

@@ -10,6 +10,7 @@ import subprocess
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from coordinator.deploy.compose import ROOT, ComposeError, Project, _service_container
@@ -18,6 +19,8 @@ from coordinator.deploy.engines import SWARM
 STACK_FILE = "compose.stack.yaml"
 #: Authentication and access control over STACK_FILE (swarm secrets; identities.py).
 SECURE_STACK_FILE = "compose.stack.secure.yaml"
+#: --agents-per-container: the agents' replicas, written beside the run's results.
+TASKS_FILE = "compose.stack.tasks.yaml"
 GWBRIDGE = "docker_gwbridge"  # the bridge the Engine makes for a node's overlay endpoints
 
 
@@ -103,12 +106,29 @@ class Stack(Project):
         files = ["-c", str(self.file)]
         if self.secrets is not None:
             files += ["-c", str(ROOT / SECURE_STACK_FILE)]
+        if self.per_container > 1:
+            files += ["-c", str(self.write_tasks())]
         self.deploy_args = ["deploy", *files, "--resolve-image", "never", self.name]
         self.base = list(self.command)
 
+    def write_tasks(self) -> Path:
+        """``--agents-per-container K``: the stack file that makes the agents
+        ``robots / K`` replicas (``compose.stack.yaml`` has one per robot), written beside
+        the run's results; each replica forks its K robots (``SWARM_PROCESSES``)."""
+        path = self.out / TASKS_FILE
+        self.out.mkdir(parents=True, exist_ok=True)
+        path.write_text(
+            "# made by swarm compose-run --engine swarm --agents-per-container "
+            f"{self.per_container}\n"
+            'version: "3.8"\nservices:\n  agent:\n    deploy:\n'
+            f"      replicas: {self.robots // self.per_container}\n"
+        )
+        return path
+
     def up(self) -> None:
-        """Deploy the stack (the agents: ``SWARM_ROBOTS`` replicas); hand out the robots'
-        credentials; sample memory from now on."""
+        """Deploy the stack (the agents: ``SWARM_ROBOTS`` replicas, or one per
+        ``per_container`` robots); hand out the robots' credentials; sample memory from now
+        on."""
         self.dc(*self.deploy_args, timeout=300)
         if self.secrets is not None:
             self.hand_out()
