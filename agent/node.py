@@ -37,6 +37,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -187,6 +188,7 @@ class Agent:
         # the reports as sent and the batches put, of the current step's iterations and the
         # last of the step before (kept: HISTORY iterations)
         self._reports: dict[tuple[int, int], bytes] = {}
+        self._plan: P.Iterate | None = None  # the newest Iterate of the step
         self._sent: dict[tuple[int, int], list[tuple[str, bytes]]] = {}
         self.resent = 0  # Iterates answered again
         # whether a peer's token vanished or this session's router did (agent.linkwatch)
@@ -521,11 +523,13 @@ class Agent:
                 landmarks=len(s.landmarks),
             )
 
-    def _wait_for(self, prev: tuple[int, int], expect: list[int]) -> list[int]:
-        """Process the queue until every expected batch of ``prev`` is in (and passes the
-        inbox's sender check); returns the senders still missing at the timeout."""
+    def _wait_for(self, prev: tuple[int, int], expect: Callable[[], list[int]]) -> list[int]:
+        """Process the queue until every batch of ``prev`` that ``expect()`` names is in
+        (and passes the inbox's sender check); returns the senders still missing at the
+        timeout. ``expect`` is asked again after every message: a newer plan of the step
+        (a robot lost meanwhile) may name fewer."""
         deadline = time.monotonic() + self.cfg.batch_timeout_s
-        missing = self._missing(prev, expect)
+        missing = self._missing(prev, expect())
         while missing and time.monotonic() < deadline:
             self.beat()
             try:
@@ -533,8 +537,8 @@ class Agent:
                 self._dispatch(key, data)
             except queue.Empty:
                 pass
-            missing = self._missing(prev, expect)
-        return sorted(set(expect) - self.inbox.senders(*prev) - self.dead)
+            missing = self._missing(prev, expect())
+        return sorted(set(expect()) - self.inbox.senders(*prev) - self.dead)
 
     def _missing(self, prev: tuple[int, int], expect: list[int]) -> set[int]:
         """Expected senders of ``prev`` whose batch is not in: while some have sent nothing,
@@ -577,17 +581,31 @@ class Agent:
 
     def _iterate(self, msg: P.Iterate) -> None:
         """Iterations ``msg.iteration`` to ``msg.last`` of step ``msg.step``, one after the
-        other, each once its expected batches are in."""
+        other, each once the batches the step's newest plan names for it are in. A plan
+        that comes while an iteration is under way (the coordinator planned the rest of the
+        step again: a robot taking part was lost) replaces the one it runs by."""
         assert self.id is not None
         t, k0 = msg.step, msg.iteration
         if not msg.includes(self.id):
             return  # left out of these iterations (paused, or not yet caught up)
-        if self._repeated(t, k0):
-            return  # asked again: its batches and reports sent again, not iterated twice
-        for k in range(k0, msg.last + 1):
-            self._iterate_one(t, k, msg.expected(self.id, k))
+        if self._plan is None or (t, k0) >= (self._plan.step, self._plan.iteration):
+            self._plan = msg
+        if self._repeated(t, k0) or self._doing is not None:
+            return  # asked again: sent again, not iterated twice; or under way: goes on
+        k = k0
+        while self._plan.step == t and k <= self._plan.last:
+            self._iterate_one(t, k)
+            k += 1
 
-    def _iterate_one(self, t: int, k: int, expect: list[int]) -> None:
+    def _expected(self, t: int, k: int) -> list[int]:
+        """The senders the newest plan names for iteration (t, k) (none if it has none)."""
+        p = self._plan
+        assert self.id is not None
+        if p is None or p.step != t or not p.iteration <= k <= p.last:
+            return []
+        return p.expected(self.id, k)
+
+    def _iterate_one(self, t: int, k: int) -> None:
         r = self.robot
         assert r is not None and self.id is not None
         self._doing = (t, k)
@@ -601,6 +619,14 @@ class Agent:
                 raise TimeoutError(f"no sensing for step {t} (have step {r.t})") from None
             self._dispatch(key, data)
         prev = (t, k - 1) if k > 0 else (t - 1, self.iters_per_step - 1)
+        plan, want = self._plan, self._expected(t, k)
+
+        def expect() -> list[int]:  # the newest plan's (one a lost robot made is smaller)
+            nonlocal plan, want
+            if self._plan is not plan:
+                plan, want = self._plan, self._expected(t, k)
+            return want
+
         missing = self._wait_for(prev, expect)
         if missing:
             self.log.event("batch_timeout", robot=self.id, step=t, iteration=k, missing=missing)

@@ -151,6 +151,12 @@ def test_killed_agent_is_noticed_and_run_finishes(tmp_path):
     assert left["t"] - killed["t"] < 1.0  # noticed within a second
     assert len(res.history) == cfg.world.steps
     assert res.final["T_WB"]["ate_m"] < res.initial["T_WB"]["ate_m"] * 2
+    # the rest of its step was planned again without it: nobody waited for its batches
+    waits = [
+        r for p in (tmp_path / "logs").glob("agent-*.jsonl")
+        for r in map(json.loads, p.read_text().splitlines()) if r["event"] == "batch_timeout"
+    ]  # fmt: skip
+    assert waits == []
 
 
 def test_malformed_input_is_logged_and_dropped(tmp_path):

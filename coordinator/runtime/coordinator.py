@@ -6,7 +6,9 @@ moves the world, publishes the link state and each robot's own sensing, then for
 step's iterations publishes one ``iterate`` naming, per iteration and robot, the senders
 whose batches of the iteration before the channel delivers, and collects every live
 robot's report of each iteration in turn while the robots go on (an agent that holds the
-batches it expects goes to the next iteration at once).
+batches it expects goes to the next iteration at once). When a robot of the plan does not
+report an iteration (it was lost), the rest of the step is planned again without it, and
+the agents run by the newer plan.
 A robot whose token disappears is dropped from the run at once; the run goes on and the
 results say who left and when.
 
@@ -985,9 +987,10 @@ class Coordinator:
                 self._checkpoint(i + 1)
             elif isinstance(ev, S.Links):
                 self._links(ev.step)
-            elif isinstance(ev, S.Deliver) and not self._planned(ev.step, ev.iteration + 1):
+            elif isinstance(ev, S.Deliver) and not self._on_plan(ev.step, ev.iteration):
                 # the agents take these batches in themselves; the next Iterate names them
-                # (within a step's plan, the plan has named them)
+                # (within a step's plan, while every robot of it reports, the plan has)
+                self._last_iterate = None
                 expect = self._expect(
                     set(self.live()),
                     self._reported,
@@ -1016,6 +1019,14 @@ class Coordinator:
                 self._checkpoint(i + 1)
             self._events_done = i + 1
         return history
+
+    def _on_plan(self, t: int, k: int) -> bool:
+        """Whether the plan covers the iteration after (t, k) and every robot it names
+        reported (t, k) (else the rest of the step is planned again: a robot was lost)."""
+        it = self._last_iterate
+        return (
+            self._planned(t, k + 1) and it is not None and self._reported == set(it.robots.tolist())
+        )
 
     def _planned(self, t: int, k: int) -> bool:
         """Whether the published plan covers iteration (t, k)."""
