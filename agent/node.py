@@ -186,7 +186,7 @@ class Agent:
         self._doing: tuple[int, int] | None = None  # the iteration under way
         self._done: tuple[int, int] | None = None  # the last one reported
         # the reports as sent and the batches put, of the current step's iterations and the
-        # last of the step before (kept: HISTORY iterations)
+        # last of the step before (:meth:`_keep`)
         self._reports: dict[tuple[int, int], bytes] = {}
         self._plan: P.Iterate | None = None  # the newest Iterate of the step
         self._sent: dict[tuple[int, int], list[tuple[str, bytes]]] = {}
@@ -558,7 +558,7 @@ class Agent:
         cur = self._doing or self._done
         if cur is None or (t, k) > cur:
             return False
-        prev = (t, k - 1) if k > 0 else (t - 1, self.iters_per_step - 1)
+        prev = self._before(t, k)
         if self._reports and (t, k) < min(self._reports):
             return True  # older than anything kept
         batches = [b for at in sorted(self._sent) if at >= prev for b in self._sent[at]]
@@ -573,6 +573,10 @@ class Agent:
             reports=len(reports),
         )  # fmt: skip
         return True
+
+    def _before(self, t: int, k: int) -> tuple[int, int]:
+        """The iteration before (t, k): the previous step's last for a step's first."""
+        return (t, k - 1) if k > 0 else (t - 1, self.iters_per_step - 1)
 
     def _keep(self, store: dict[tuple[int, int], Any]) -> None:
         """Forget all but the last ``iters_per_step + 1`` iterations of ``store``."""
@@ -618,7 +622,7 @@ class Agent:
             except queue.Empty:
                 raise TimeoutError(f"no sensing for step {t} (have step {r.t})") from None
             self._dispatch(key, data)
-        prev = (t, k - 1) if k > 0 else (t - 1, self.iters_per_step - 1)
+        prev = self._before(t, k)
         plan, want = self._plan, self._expected(t, k)
 
         def expect() -> list[int]:  # the newest plan's (one a lost robot made is smaller)

@@ -609,9 +609,9 @@ class Coordinator:
                 self._put(P.sense_key(self.run, r), self.sensing_log[s - 1][r])
         if self._last_links is not None:
             self._put(P.ctl_key(self.run, "links"), self._last_links)
-        it = self._last_iterate
-        if it is not None and it.step == t and it.iteration <= k <= it.last:
-            self._put(P.ctl_key(self.run, "iterate"), it.sliced(k))
+        if self._planned(t, k):
+            assert self._last_iterate is not None
+            self._put(P.ctl_key(self.run, "iterate"), self._last_iterate.sliced(k))
 
     def _open(self) -> None:
         run = self.run
@@ -1024,9 +1024,9 @@ class Coordinator:
         """Whether the plan covers the iteration after (t, k) and every robot it names
         reported (t, k) (else the rest of the step is planned again: a robot was lost)."""
         it = self._last_iterate
-        return (
-            self._planned(t, k + 1) and it is not None and self._reported == set(it.robots.tolist())
-        )
+        if it is None or not self._planned(t, k + 1):
+            return False
+        return self._reported == set(it.robots.tolist())
 
     def _planned(self, t: int, k: int) -> bool:
         """Whether the published plan covers iteration (t, k)."""
